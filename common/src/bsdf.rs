@@ -1,0 +1,386 @@
+//! The glTF metallic-roughness BSDF in a local shading frame (z = shading normal):
+//!
+//! `f = (1 − m)(1 − F_d(n·v)) c/π + F(v·h) D(h) G₂(v, l) / (4 |n·v| |n·l|)`
+//!
+//! with `F` Schlick's Fresnel of `F₀ = lerp(0.04, c, m)`, `F_d` that of the dielectric
+//! `F₀ = 0.04`, `D` the GGX (Trowbridge-Reitz) distribution of `α = roughness²` (at least
+//! [`MIN_ALPHA`]) and `G₂` Smith's height-correlated masking-shadowing. This is the
+//! specification's `mix(dielectric_brdf, metal_brdf, metallic)` written as one sum, with one
+//! change: the diffuse layer is weighted by `1 − F_d(n·v)` instead of the specification's
+//! `1 − F_d(v·h)`, which gains energy at grazing angles (albedo 1.35 at 80° for a smooth
+//! white dielectric); with `n·v` the albedo never exceeds one (see the furnace tests).
+//! Sampling picks the specular lobe (visible-normal sampling, Heitz 2018) or the cosine
+//! lobe with a probability from their Fresnel-weighted albedos, and the pdf is the mixture,
+//! so one-sample MIS against light sampling stays valid.
+
+use glam::Vec3;
+use std::f32::consts::PI;
+
+use crate::material::{MIN_ALPHA, SurfacePoint};
+use crate::sampling::{cosine_hemisphere, cosine_hemisphere_pdf};
+
+/// The BSDF at one surface point, in the local frame.
+#[derive(Clone, Copy, Debug)]
+pub struct Bsdf {
+    diffuse: Vec3,
+    f0: Vec3,
+    alpha: f32,
+    has_diffuse: bool,
+}
+
+/// A sampled direction with its BSDF value and pdf.
+#[derive(Clone, Copy, Debug)]
+pub struct BsdfSample {
+    /// The incident direction (local frame).
+    pub wi: Vec3,
+    /// The BSDF value for (wo, wi), cosine not included.
+    pub f: Vec3,
+    /// The solid-angle pdf of `wi`.
+    pub pdf: f32,
+}
+
+fn schlick(f0: Vec3, cos: f32) -> Vec3 {
+    let k = (1.0 - cos).clamp(0.0, 1.0).powi(5);
+    f0 + (Vec3::ONE - f0) * k
+}
+
+fn luminance(c: Vec3) -> f32 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
+impl Bsdf {
+    /// The BSDF of `surface`.
+    pub fn new(surface: &SurfacePoint) -> Bsdf {
+        let m = surface.metallic;
+        let c = surface.base_color;
+        Bsdf {
+            diffuse: c * (1.0 - m),
+            f0: Vec3::splat(0.04).lerp(c, m),
+            alpha: (surface.roughness * surface.roughness).max(MIN_ALPHA),
+            has_diffuse: m < 1.0 && c.max_element() > 0.0,
+        }
+    }
+
+    /// The GGX α in use.
+    pub fn alpha(&self) -> f32 {
+        self.alpha
+    }
+
+    /// GGX D written as `1 / (π α² ((x² + y²)/α² + z²)²)`, which avoids the cancellation of
+    /// `1 − cos²θ` that the textbook form suffers at small α.
+    fn d(&self, h: Vec3) -> f32 {
+        let a2 = self.alpha * self.alpha;
+        let k = (h.x * h.x + h.y * h.y) / a2 + h.z * h.z;
+        1.0 / (PI * a2 * k * k)
+    }
+
+    fn lambda(&self, w: Vec3) -> f32 {
+        let tan2 = (w.x * w.x + w.y * w.y) / (w.z * w.z);
+        0.5 * (-1.0 + (1.0 + self.alpha * self.alpha * tan2).sqrt())
+    }
+
+    fn g1(&self, w: Vec3) -> f32 {
+        1.0 / (1.0 + self.lambda(w))
+    }
+
+    /// Probability of sampling the specular lobe for outgoing direction `wo`.
+    fn spec_prob(&self, wo: Vec3) -> f32 {
+        if !self.has_diffuse {
+            return 1.0;
+        }
+        let s = luminance(schlick(self.f0, wo.z));
+        let d = luminance(self.diffuse) * (1.0 - luminance(schlick(Vec3::splat(0.04), wo.z)));
+        (s / (s + d)).clamp(0.05, 0.95)
+    }
+
+    /// The BSDF value for outgoing `wo` and incident `wi` (both local; zero below the surface).
+    pub fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+        if wo.z <= 0.0 || wi.z <= 0.0 {
+            return Vec3::ZERO;
+        }
+        let h = (wo + wi).normalize();
+        if !h.is_finite() {
+            return Vec3::ZERO;
+        }
+        let vh = wo.dot(h).max(0.0);
+        let spec = schlick(self.f0, vh)
+            * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))));
+        let diff = if self.has_diffuse {
+            self.diffuse * ((1.0 - schlick(Vec3::splat(0.04), wo.z).x) / PI)
+        } else {
+            Vec3::ZERO
+        };
+        spec + diff
+    }
+
+    /// The pdf with which [`Bsdf::sample`] returns `wi` for `wo`.
+    pub fn pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
+        if wo.z <= 0.0 || wi.z <= 0.0 {
+            return 0.0;
+        }
+        let h = (wo + wi).normalize();
+        if !h.is_finite() {
+            return 0.0;
+        }
+        let ps = self.spec_prob(wo);
+        // Visible-normal pdf of h, mapped through reflection: D_wo(h) / (4 wo·h).
+        let spec_pdf = self.g1(wo) * self.d(h) / (4.0 * wo.z);
+        ps * spec_pdf + (1.0 - ps) * cosine_hemisphere_pdf(wi.z)
+    }
+
+    /// Samples an incident direction for `wo` with three uniform numbers (lobe, then 2-D).
+    pub fn sample(&self, wo: Vec3, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
+        if wo.z <= 0.0 {
+            return None;
+        }
+        let wi = if u_lobe < self.spec_prob(wo) {
+            let h = self.sample_visible_normal(wo, u);
+            let wi = 2.0 * wo.dot(h) * h - wo;
+            if wi.z <= 0.0 {
+                return None;
+            }
+            wi
+        } else {
+            cosine_hemisphere(u)
+        };
+        let pdf = self.pdf(wo, wi);
+        if !(pdf > 0.0) || !pdf.is_finite() {
+            return None;
+        }
+        Some(BsdfSample {
+            wi,
+            f: self.eval(wo, wi),
+            pdf,
+        })
+    }
+
+    /// Heitz 2018: a microfacet normal distributed as GGX's visible normals from `wo`.
+    fn sample_visible_normal(&self, wo: Vec3, u: [f32; 2]) -> Vec3 {
+        let a = self.alpha;
+        let vh = Vec3::new(a * wo.x, a * wo.y, wo.z).normalize();
+        let len2 = vh.x * vh.x + vh.y * vh.y;
+        let t1 = if len2 > 0.0 {
+            Vec3::new(-vh.y, vh.x, 0.0) / len2.sqrt()
+        } else {
+            Vec3::X
+        };
+        let t2 = vh.cross(t1);
+        let r = u[0].sqrt();
+        let phi = 2.0 * PI * u[1];
+        let p1 = r * phi.cos();
+        let s = 0.5 * (1.0 + vh.z);
+        let p2 = (1.0 - s) * (1.0 - p1 * p1).max(0.0).sqrt() + s * r * phi.sin();
+        let nh = p1 * t1 + p2 * t2 + (1.0 - p1 * p1 - p2 * p2).max(0.0).sqrt() * vh;
+        Vec3::new(a * nh.x, a * nh.y, nh.z.max(1e-6)).normalize()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sampling::spherical_direction;
+
+    const THETA_BINS: usize = 32;
+    const PHI_BINS: usize = 32;
+
+    fn surface(base: f32, metallic: f32, roughness: f32) -> SurfacePoint {
+        SurfacePoint {
+            base_color: Vec3::splat(base),
+            metallic,
+            roughness,
+            emission: Vec3::ZERO,
+        }
+    }
+
+    /// Deterministic low-discrepancy numbers for the tests (R2 sequence).
+    fn r2(i: u32) -> [f32; 3] {
+        let g = 1.220_744_1_f64;
+        let a = [1.0 / g, 1.0 / (g * g), 1.0 / (g * g * g)];
+        let f = |k: usize| ((0.5 + a[k] * f64::from(i)).fract()) as f32;
+        [f(0), f(1), f(2)]
+    }
+
+    fn hash_uniform(i: u64, k: u64) -> f32 {
+        crate::rng::PathKey::new(0xC0FFEE, i as u32, k as u32).uniform(0, 0)
+    }
+
+    /// Upper tail probability of the χ² distribution (Wilson-Hilferty approximation).
+    fn chi2_p_value(x: f64, dof: f64) -> f64 {
+        let z =
+            ((x / dof).powf(1.0 / 3.0) - (1.0 - 2.0 / (9.0 * dof))) / (2.0 / (9.0 * dof)).sqrt();
+        0.5 * erfc(z / std::f64::consts::SQRT_2)
+    }
+
+    fn erfc(x: f64) -> f64 {
+        // Numerical Recipes' erfc approximation, relative error below 1.2e-7.
+        let z = x.abs();
+        let t = 1.0 / (1.0 + 0.5 * z);
+        let r = t
+            * (-z * z - 1.265_512_23
+                + t * (1.000_023_68
+                    + t * (0.374_091_96
+                        + t * (0.096_784_18
+                            + t * (-0.186_288_06
+                                + t * (0.278_868_07
+                                    + t * (-1.135_203_98
+                                        + t * (1.488_515_87
+                                            + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+                .exp();
+        if x >= 0.0 { r } else { 2.0 - r }
+    }
+
+    /// χ² test of `sample` against `pdf` on a (cos θ, φ) grid over the sphere; returns the
+    /// p-value. Expected counts come from integrating the pdf over each bin numerically.
+    fn chi2_test(sample: impl Fn(u32) -> Option<Vec3>, pdf: impl Fn(Vec3) -> f32, n: u32) -> f64 {
+        let mut observed = vec![0f64; THETA_BINS * PHI_BINS];
+        for i in 0..n {
+            if let Some(w) = sample(i) {
+                let theta = w.z.clamp(-1.0, 1.0).acos();
+                let phi = w.y.atan2(w.x).rem_euclid(2.0 * PI);
+                let ti = ((theta / PI * THETA_BINS as f32) as usize).min(THETA_BINS - 1);
+                let pi = ((phi / (2.0 * PI) * PHI_BINS as f32) as usize).min(PHI_BINS - 1);
+                observed[ti * PHI_BINS + pi] += 1.0;
+            }
+        }
+        // Midpoint rule on a sub-grid, with the sin θ of the solid-angle measure.
+        let (sub_t, sub_p) = (64, 64);
+        let (dtheta, dphi) = (
+            std::f64::consts::PI / THETA_BINS as f64,
+            2.0 * std::f64::consts::PI / PHI_BINS as f64,
+        );
+        let mut expected = vec![0f64; THETA_BINS * PHI_BINS];
+        for ti in 0..THETA_BINS {
+            for pi in 0..PHI_BINS {
+                let mut acc = 0.0f64;
+                for a in 0..sub_t {
+                    let theta = (ti as f64 + (a as f64 + 0.5) / sub_t as f64) * dtheta;
+                    for b in 0..sub_p {
+                        let phi = (pi as f64 + (b as f64 + 0.5) / sub_p as f64) * dphi;
+                        acc += f64::from(pdf(spherical_direction(theta.cos() as f32, phi as f32)))
+                            * theta.sin();
+                    }
+                }
+                expected[ti * PHI_BINS + pi] =
+                    acc / f64::from(sub_t * sub_p) * dtheta * dphi * f64::from(n);
+            }
+        }
+        // Pool bins with small expected counts, as pbrt's and Mitsuba's tests do.
+        let (mut chi2, mut dof, mut pool_e, mut pool_o) = (0.0, -1.0, 0.0, 0.0);
+        for (e, o) in expected.iter().zip(&observed) {
+            if *e < 5.0 {
+                pool_e += e;
+                pool_o += o;
+            } else {
+                chi2 += (o - e) * (o - e) / e;
+                dof += 1.0;
+            }
+        }
+        if pool_e > 5.0 {
+            chi2 += (pool_o - pool_e) * (pool_o - pool_e) / pool_e;
+            dof += 1.0;
+        } else {
+            assert!(pool_o < 10.0, "samples where the pdf is ~0: {pool_o}");
+        }
+        chi2_p_value(chi2, dof)
+    }
+
+    #[test]
+    fn cosine_sampling_matches_its_pdf() {
+        let p = chi2_test(
+            |i| {
+                Some(cosine_hemisphere([
+                    hash_uniform(u64::from(i), 1),
+                    hash_uniform(u64::from(i), 2),
+                ]))
+            },
+            |w| cosine_hemisphere_pdf(w.z),
+            400_000,
+        );
+        assert!(p > 1e-3, "p-value {p}");
+    }
+
+    #[test]
+    fn bsdf_sampling_matches_its_pdf_for_many_materials() {
+        for &(metallic, roughness) in &[
+            (0.0, 1.0),
+            (0.0, 0.5),
+            (1.0, 0.3),
+            (0.5, 0.25),
+            (1.0, 1.0),
+            (1.0, 0.2),
+        ] {
+            for &theta_deg in &[10.0f32, 60.0, 85.0] {
+                let bsdf = Bsdf::new(&surface(0.8, metallic, roughness));
+                let wo = spherical_direction(theta_deg.to_radians().cos(), 0.7);
+                let p = chi2_test(
+                    |i| {
+                        let i = u64::from(i);
+                        bsdf.sample(
+                            wo,
+                            hash_uniform(i, 3),
+                            [hash_uniform(i, 4), hash_uniform(i, 5)],
+                        )
+                        .map(|s| s.wi)
+                    },
+                    |wi| bsdf.pdf(wo, wi),
+                    400_000,
+                );
+                assert!(
+                    p > 1e-3,
+                    "metallic {metallic} roughness {roughness} theta {theta_deg}: p-value {p}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_pdf_and_value_agree_with_eval() {
+        let bsdf = Bsdf::new(&surface(0.7, 0.3, 0.4));
+        let wo = spherical_direction(0.6, 1.0);
+        for i in 0..1000 {
+            let [a, b, c] = r2(i);
+            if let Some(s) = bsdf.sample(wo, a, [b, c]) {
+                assert!((s.pdf - bsdf.pdf(wo, s.wi)).abs() <= 1e-4 * s.pdf);
+                assert_eq!(s.f, bsdf.eval(wo, s.wi));
+            }
+        }
+    }
+
+    /// Albedo ∫ f cos dω by importance sampling: never above one (white furnace of the BSDF).
+    fn albedo(bsdf: &Bsdf, wo: Vec3) -> f32 {
+        let n = 200_000;
+        let mut sum = 0.0f64;
+        for i in 0..n {
+            let [a, b, c] = r2(i);
+            if let Some(s) = bsdf.sample(wo, a, [b, c]) {
+                let w = s.f * s.wi.z / s.pdf;
+                assert!(w.is_finite(), "non-finite weight");
+                sum += f64::from(w.max_element());
+            }
+        }
+        (sum / f64::from(n)) as f32
+    }
+
+    #[test]
+    fn energy_never_grows_even_at_extreme_parameters() {
+        for &(metallic, roughness) in &[
+            (0.0, 0.0),
+            (0.0, 1.0),
+            (1.0, 0.0),
+            (1.0, 1.0),
+            (0.5, 0.5),
+            (1.0, 0.01),
+        ] {
+            let bsdf = Bsdf::new(&surface(1.0, metallic, roughness));
+            for &theta_deg in &[0.0f32, 45.0, 80.0, 89.9] {
+                let wo = spherical_direction(theta_deg.to_radians().cos(), 0.3);
+                let a = albedo(&bsdf, wo);
+                assert!(
+                    a <= 1.0 + 0.01,
+                    "metallic {metallic} roughness {roughness} theta {theta_deg}: albedo {a}"
+                );
+                assert!(a > 0.0);
+            }
+        }
+    }
+}

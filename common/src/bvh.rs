@@ -1,0 +1,222 @@
+//! The scene's bounding volume hierarchy: built by obvhs (PLOC BVH2 with reinsertion), then
+//! traversed by our own code so that every backend shares one traversal, one node test and
+//! one intersection routine, with counters.
+//!
+//! Exactness: the node test is conservative (the slab's far distance is widened by
+//! `1 + 2·γ(3)` as in pbrt-v4) and never culls a node whose near distance equals the best hit,
+//! and ties in `t` go to the smallest primitive id. Together with the watertight triangle
+//! test this makes the closest hit independent of the tree's shape and of the order in which
+//! nodes are visited, which is what lets clustered traversal reorder work freely.
+
+use std::time::Duration;
+
+use glam::{Vec3, Vec3A};
+use obvhs::{BvhBuildParams, bvh2::node::Bvh2Node, triangle::Triangle};
+
+use crate::intersect::ShearedRay;
+use crate::ray::{Hit, NO_HIT, Ray};
+
+/// Traversal work done, added up over any number of rays.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct TraceCounters {
+    /// Rays traced.
+    pub rays: u64,
+    /// BVH nodes whose box was tested.
+    pub node_tests: u64,
+    /// Ray/triangle tests.
+    pub tri_tests: u64,
+}
+
+impl TraceCounters {
+    /// Adds `other` into `self`.
+    pub fn add(&mut self, other: &TraceCounters) {
+        self.rays += other.rays;
+        self.node_tests += other.node_tests;
+        self.tri_tests += other.tri_tests;
+    }
+}
+
+/// γ(3) of pbrt-v4: the bound on the relative error of three float operations.
+const GAMMA3: f32 = 3.0 * f32::EPSILON * 0.5 / (1.0 - 3.0 * f32::EPSILON * 0.5);
+
+/// A BVH over the scene's triangles, with the triangles stored in leaf order.
+pub struct Bvh {
+    nodes: Vec<Bvh2Node>,
+    /// Triangle vertices in leaf order.
+    tris: Vec<[Vec3; 3]>,
+    /// For each triangle in leaf order, its index in the scene.
+    prim_ids: Vec<u32>,
+}
+
+/// A ray with the quantities the node test needs, computed once.
+struct PreparedRay {
+    origin: Vec3,
+    inv_dir: Vec3,
+    sheared: ShearedRay,
+}
+
+impl PreparedRay {
+    fn new(ray: &Ray) -> Self {
+        PreparedRay {
+            origin: ray.origin,
+            inv_dir: ray.dir.recip(),
+            sheared: ShearedRay::new(ray),
+        }
+    }
+
+    /// Near distance of the ray's entry into `node`'s box, if it enters it within `[0, t_max]`.
+    #[inline(always)]
+    fn enter(&self, node: &Bvh2Node, t_max: f32) -> Option<f32> {
+        let lo = (Vec3::from(node.aabb.min) - self.origin) * self.inv_dir;
+        let hi = (Vec3::from(node.aabb.max) - self.origin) * self.inv_dir;
+        // f32::min/max ignore the NaN of 0·∞ (a ray in a slab's plane): that axis does not cull.
+        let near =
+            lo.x.min(hi.x)
+                .max(lo.y.min(hi.y))
+                .max(lo.z.min(hi.z))
+                .max(0.0);
+        let far =
+            lo.x.max(hi.x)
+                .min(lo.y.max(hi.y))
+                .min(lo.z.max(hi.z))
+                .min(t_max)
+                * (1.0 + 2.0 * GAMMA3);
+        (near <= far).then_some(near)
+    }
+}
+
+impl Bvh {
+    /// Builds the BVH of `tris` (triangle `i` is primitive `i`).
+    pub fn build(tris: &[[Vec3; 3]]) -> Bvh {
+        if tris.is_empty() {
+            return Bvh {
+                nodes: Vec::new(),
+                tris: Vec::new(),
+                prim_ids: Vec::new(),
+            };
+        }
+        let obvhs_tris: Vec<Triangle> = tris
+            .iter()
+            .map(|t| Triangle {
+                v0: Vec3A::from(t[0]),
+                v1: Vec3A::from(t[1]),
+                v2: Vec3A::from(t[2]),
+            })
+            .collect();
+        let bvh2 = obvhs::bvh2::builder::build_bvh2_from_tris(
+            &obvhs_tris,
+            BvhBuildParams::medium_build(),
+            &mut Duration::default(),
+        );
+        let leaf_tris = bvh2
+            .primitive_indices
+            .iter()
+            .map(|&i| tris[i as usize])
+            .collect();
+        Bvh {
+            nodes: bvh2.nodes,
+            tris: leaf_tris,
+            prim_ids: bvh2.primitive_indices,
+        }
+    }
+
+    /// Number of nodes.
+    pub fn node_count(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// Bytes held by the nodes and the leaf-ordered triangles.
+    pub fn memory_bytes(&self) -> usize {
+        self.nodes.len() * size_of::<Bvh2Node>()
+            + self.tris.len() * size_of::<[Vec3; 3]>()
+            + self.prim_ids.len() * size_of::<u32>()
+    }
+
+    /// The closest hit of `ray` in `(0, ray.t_max]`, ties going to the smallest primitive id.
+    pub fn closest(&self, ray: &Ray, counters: &mut TraceCounters) -> Hit {
+        let mut best = Hit {
+            t: ray.t_max,
+            ..Hit::MISS
+        };
+        self.traverse(ray, counters, |_, _| false, &mut best);
+        if best.prim == NO_HIT { Hit::MISS } else { best }
+    }
+
+    /// Whether anything lies on `ray` in `(0, ray.t_max]`; stops at the first hit found.
+    pub fn occluded(&self, ray: &Ray, counters: &mut TraceCounters) -> bool {
+        let mut best = Hit {
+            t: ray.t_max,
+            ..Hit::MISS
+        };
+        self.traverse(ray, counters, |_, _| true, &mut best);
+        best.prim != NO_HIT
+    }
+
+    /// Depth-first traversal, nearer child first; `stop(best, prim)` ends it after a hit.
+    #[inline(always)]
+    fn traverse(
+        &self,
+        ray: &Ray,
+        counters: &mut TraceCounters,
+        stop: impl Fn(&Hit, u32) -> bool,
+        best: &mut Hit,
+    ) {
+        counters.rays += 1;
+        let Some(root) = self.nodes.first() else {
+            return;
+        };
+        let pr = PreparedRay::new(ray);
+        counters.node_tests += 1;
+        if pr.enter(root, best.t).is_none() {
+            return;
+        }
+        let mut stack: Vec<u32> = Vec::with_capacity(64);
+        let mut current = 0u32;
+        loop {
+            let node = &self.nodes[current as usize];
+            if node.prim_count > 0 {
+                let first = node.first_index as usize;
+                for i in first..first + node.prim_count as usize {
+                    counters.tri_tests += 1;
+                    let [p0, p1, p2] = self.tris[i];
+                    if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
+                        let prim = self.prim_ids[i];
+                        if t < best.t || prim < best.prim {
+                            *best = Hit { t, prim, u, v };
+                            if stop(best, prim) {
+                                return;
+                            }
+                        }
+                    }
+                }
+            } else {
+                let left = node.first_index;
+                let right = left + 1;
+                counters.node_tests += 2;
+                let tl = pr.enter(&self.nodes[left as usize], best.t);
+                let tr = pr.enter(&self.nodes[right as usize], best.t);
+                match (tl, tr) {
+                    (Some(a), Some(b)) => {
+                        let (near, far) = if b < a { (right, left) } else { (left, right) };
+                        stack.push(far);
+                        current = near;
+                        continue;
+                    }
+                    (Some(_), None) => {
+                        current = left;
+                        continue;
+                    }
+                    (None, Some(_)) => {
+                        current = right;
+                        continue;
+                    }
+                    (None, None) => {}
+                }
+            }
+            match stack.pop() {
+                Some(next) => current = next,
+                None => return,
+            }
+        }
+    }
+}

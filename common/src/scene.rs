@@ -1,0 +1,150 @@
+//! The scene as the renderer sees it: world-space triangles with their shading attributes,
+//! materials, textures, cameras and punctual lights. Loaded from glTF by
+//! [`crate::gltf_load`] or built in memory by [`crate::procedural`].
+
+use glam::{Vec2, Vec3};
+
+use crate::camera::CameraDesc;
+use crate::material::{Material, SurfacePoint};
+use crate::texture::Texture;
+
+/// A punctual light of `KHR_lights_punctual`, in world space, intensity in the
+/// extension's units (candela for point and spot lights, lux for directional lights).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PunctualLight {
+    /// Emits in every direction from a point.
+    Point {
+        /// World position.
+        position: Vec3,
+        /// Colour times intensity.
+        intensity: Vec3,
+    },
+    /// A point light restricted to a cone with smooth falloff.
+    Spot {
+        /// World position.
+        position: Vec3,
+        /// Unit direction the spot points to.
+        direction: Vec3,
+        /// Colour times intensity.
+        intensity: Vec3,
+        /// Cosine of the inner cone angle (full intensity inside).
+        cos_inner: f32,
+        /// Cosine of the outer cone angle (zero outside).
+        cos_outer: f32,
+    },
+    /// Parallel light from infinitely far away.
+    Directional {
+        /// Unit direction the light travels in.
+        direction: Vec3,
+        /// Colour times illuminance.
+        irradiance: Vec3,
+    },
+}
+
+/// A renderable scene. Triangle `i` has positions `positions[i]`, shading normals
+/// `normals[i]`, texture coordinates `uvs[i]` and material `materials[material_of[i]]`.
+#[derive(Clone, Debug, Default)]
+pub struct Scene {
+    /// Vertex positions of each triangle, counter-clockwise seen from the front.
+    pub positions: Vec<[Vec3; 3]>,
+    /// Shading normals at the vertices (the geometric normal where the file has none).
+    pub normals: Vec<[Vec3; 3]>,
+    /// Texture coordinates of set 0 (zero where the file has none).
+    pub uvs: Vec<[Vec2; 3]>,
+    /// Material index of each triangle.
+    pub material_of: Vec<u32>,
+    /// Materials.
+    pub materials: Vec<Material>,
+    /// Textures, decoded to linear floats.
+    pub textures: Vec<Texture>,
+    /// Perspective cameras, in the order of the file's camera nodes.
+    pub cameras: Vec<CameraDesc>,
+    /// Punctual lights.
+    pub punctual_lights: Vec<PunctualLight>,
+}
+
+/// Everything shading needs to know about a hit point.
+#[derive(Clone, Copy, Debug)]
+pub struct HitPoint {
+    /// World position.
+    pub p: Vec3,
+    /// Unit geometric normal (front side by winding).
+    pub ng: Vec3,
+    /// Unit shading normal, on the same side as `ng`.
+    pub ns: Vec3,
+    /// Texture coordinates.
+    pub uv: Vec2,
+    /// The material's values there.
+    pub surface: SurfacePoint,
+    /// Whether the back face of an emitter emits too.
+    pub double_sided: bool,
+}
+
+impl Scene {
+    /// Number of triangles.
+    pub fn triangle_count(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// The axis-aligned bounds of all triangles as (min, max); zero-size at the origin when
+    /// the scene is empty.
+    pub fn bounds(&self) -> (Vec3, Vec3) {
+        let mut lo = Vec3::splat(f32::INFINITY);
+        let mut hi = Vec3::splat(f32::NEG_INFINITY);
+        for t in &self.positions {
+            for p in t {
+                lo = lo.min(*p);
+                hi = hi.max(*p);
+            }
+        }
+        if lo.x > hi.x {
+            (Vec3::ZERO, Vec3::ZERO)
+        } else {
+            (lo, hi)
+        }
+    }
+
+    /// The unit geometric normal of triangle `prim` (zero for a degenerate triangle).
+    pub fn geometric_normal(&self, prim: u32) -> Vec3 {
+        let [a, b, c] = self.positions[prim as usize];
+        (b - a).cross(c - a).normalize_or_zero()
+    }
+
+    /// The point of triangle `prim` at barycentrics `(b1, b2)` with its attributes.
+    pub fn hit_point(&self, prim: u32, b1: f32, b2: f32) -> HitPoint {
+        let i = prim as usize;
+        let b0 = 1.0 - b1 - b2;
+        let [a, b, c] = self.positions[i];
+        let p = a * b0 + b * b1 + c * b2;
+        let ng = self.geometric_normal(prim);
+        let [na, nb, nc] = self.normals[i];
+        let ns = (na * b0 + nb * b1 + nc * b2).normalize_or_zero();
+        let ns = if ns == Vec3::ZERO || !ns.is_finite() {
+            ng
+        } else if ns.dot(ng) < 0.0 {
+            -ns
+        } else {
+            ns
+        };
+        let [ua, ub, uc] = self.uvs[i];
+        let uv = ua * b0 + ub * b1 + uc * b2;
+        let material = &self.materials[self.material_of[i] as usize];
+        HitPoint {
+            p,
+            ng,
+            ns,
+            uv,
+            surface: material.at(uv, &self.textures),
+            double_sided: material.double_sided,
+        }
+    }
+
+    /// Appends a triangle with flat normals and zero texture coordinates.
+    pub fn push_flat_triangle(&mut self, tri: [Vec3; 3], material: u32) {
+        let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]).normalize_or_zero();
+        self.positions.push(tri);
+        self.normals.push([n; 3]);
+        self.uvs.push([Vec2::ZERO; 3]);
+        self.material_of.push(material);
+    }
+}

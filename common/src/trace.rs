@@ -1,0 +1,69 @@
+//! The trace boundary: a batch of rays in, one result per ray out. Rays are traced in the
+//! order of `order` (ray ids, grouped into clusters that are ranges of `order`); results are
+//! returned in that order and matched back to rays by id by the caller.
+//!
+//! [`TraceBackend`] is implemented by the coordinator's in-process thread pool and by the
+//! remote farm backend; [`trace_cluster_closest`] and [`trace_cluster_occluded`] are the
+//! per-cluster routines that every implementation runs, so results are the same bits.
+
+use crate::bvh::{Bvh, TraceCounters};
+use crate::ray::{Hit, Ray};
+
+/// A cluster: a range of the order array, traced together as one task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Cluster {
+    /// First position in the order array.
+    pub start: u32,
+    /// Number of rays.
+    pub len: u32,
+}
+
+/// Something that traces batches of rays against the scene.
+pub trait TraceBackend: Send + Sync {
+    /// A short name for statistics.
+    fn name(&self) -> String;
+
+    /// Closest hits of `rays[order[k]]`, written to `out[k]`, traced cluster by cluster.
+    fn trace_closest(
+        &self,
+        rays: &[Ray],
+        order: &[u32],
+        clusters: &[Cluster],
+        out: &mut [Hit],
+    ) -> TraceCounters;
+
+    /// Occlusion of `rays[order[k]]` (true if anything blocks it), written to `out[k]`.
+    fn trace_occluded(
+        &self,
+        rays: &[Ray],
+        order: &[u32],
+        clusters: &[Cluster],
+        out: &mut [bool],
+    ) -> TraceCounters;
+}
+
+/// Traces the rays `ids` of one cluster for their closest hits into `out` (same length).
+pub fn trace_cluster_closest(
+    bvh: &Bvh,
+    rays: &[Ray],
+    ids: &[u32],
+    out: &mut [Hit],
+    counters: &mut TraceCounters,
+) {
+    for (&id, hit) in ids.iter().zip(out.iter_mut()) {
+        *hit = bvh.closest(&rays[id as usize], counters);
+    }
+}
+
+/// Traces the rays `ids` of one cluster for occlusion into `out` (same length).
+pub fn trace_cluster_occluded(
+    bvh: &Bvh,
+    rays: &[Ray],
+    ids: &[u32],
+    out: &mut [bool],
+    counters: &mut TraceCounters,
+) {
+    for (&id, blocked) in ids.iter().zip(out.iter_mut()) {
+        *blocked = bvh.occluded(&rays[id as usize], counters);
+    }
+}
