@@ -30,6 +30,12 @@ pub struct Hit {
     pub v: f32,
 }
 
+impl Default for Hit {
+    fn default() -> Self {
+        Hit::MISS
+    }
+}
+
 impl Hit {
     /// The result of a ray that hit nothing.
     pub const MISS: Hit = Hit {

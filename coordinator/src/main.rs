@@ -1,1 +1,5 @@
-fn main() {}
+//! `clustrace`: render glTF scenes with deferred, clustered path tracing.
+
+fn main() -> std::process::ExitCode {
+    clustrace_coordinator::cli::main()
+}

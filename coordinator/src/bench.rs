@@ -1,0 +1,275 @@
+//! `clustrace bench`: classic vs wavefront vs clustered on the same scenes, settings and
+//! seed (hence the same rays, by invariant 1) and the same BVH, in one run. Per scene and
+//! mode it records per-depth rays, node and triangle tests per ray, the cluster-size
+//! histogram, trace-phase rays/s (tracing only) and the time of the clustering stage, and
+//! end-to-end rays/s (clustering and shading counted). It checks that the three images are
+//! bit-identical. Results go to `<out>/bench.json` and `<out>/bench.md`.
+//!
+//! Scenes: the Cornell box and the Cornell box filled with spheres at about 10 k, 1 M and
+//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images), generated here.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use clustrace_common::procedural;
+use clustrace_common::scene::Scene;
+
+use crate::backend::LocalBackend;
+use crate::render::{self, Mode, Prepared, RenderSettings};
+use crate::stats::RenderStats;
+
+/// Options of `clustrace bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Small scenes and images, for CI (a minute or so).
+    #[arg(long)]
+    pub quick: bool,
+    /// Directory for bench.json and bench.md.
+    #[arg(long, default_value = "bench-results")]
+    pub out: PathBuf,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Image width and height in pixels (default 192, quick 96).
+    #[arg(long)]
+    pub size: Option<u32>,
+    /// Samples per pixel (default 4, quick 2).
+    #[arg(long)]
+    pub spp: Option<u32>,
+}
+
+/// One mode on one scene.
+#[derive(Debug, Serialize)]
+pub struct ModeResult {
+    /// classic, wavefront or clustered.
+    pub mode: String,
+    /// End-to-end rays/s (closest + shadow rays over the render time).
+    pub end_to_end_rays_per_s: f64,
+    /// Trace-phase rays/s (rays over traversal time only; not separable in classic mode).
+    pub trace_rays_per_s: Option<f64>,
+    /// Seconds clustering (keys, sort, cut) over all depths.
+    pub cluster_s: f64,
+    /// The full statistics of the render.
+    pub stats: RenderStats,
+}
+
+/// One scene.
+#[derive(Debug, Serialize)]
+pub struct SceneResult {
+    /// Scene name.
+    pub scene: String,
+    /// Triangles.
+    pub triangles: usize,
+    /// Seconds to build the BVH.
+    pub bvh_build_s: f64,
+    /// Whether the three modes gave bit-identical images.
+    pub identical_images: bool,
+    /// Per mode.
+    pub modes: Vec<ModeResult>,
+}
+
+/// The whole run.
+#[derive(Debug, Serialize)]
+pub struct BenchReport {
+    /// The machine (CPU model and core count).
+    pub machine: String,
+    /// The command line.
+    pub command: String,
+    /// UTC date.
+    pub date: String,
+    /// Image size, spp, depth.
+    pub settings: String,
+    /// Per scene.
+    pub scenes: Vec<SceneResult>,
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cpu}, {cores} cores")
+}
+
+/// Today's UTC date as YYYY-MM-DD (civil-from-days, Howard Hinnant's algorithm).
+pub fn utc_date() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let z = secs.div_euclid(86_400) + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}")
+}
+
+fn bench_scene(name: &str, scene: Scene, settings: &RenderSettings) -> Result<SceneResult> {
+    let triangles = scene.triangle_count();
+    eprintln!("bench: {name}: {triangles} triangles, building the BVH");
+    let prepared = Prepared::new(scene);
+    let backend = LocalBackend::new(prepared.bvh.clone());
+    let mut modes = Vec::new();
+    let mut images = Vec::new();
+    for mode in [Mode::Classic, Mode::Wavefront, Mode::Clustered] {
+        let s = RenderSettings {
+            mode,
+            ..settings.clone()
+        };
+        let t = Instant::now();
+        let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
+        eprintln!(
+            "bench: {name}: {} in {:.2} s",
+            mode.name(),
+            t.elapsed().as_secs_f64()
+        );
+        let stats = out.stats;
+        let (rays, traverse_s, cluster_s) =
+            stats
+                .depths
+                .iter()
+                .fold((0u64, 0f64, 0f64), |(r, t, c), d| {
+                    (
+                        r + d.closest.rays + d.shadow.rays,
+                        t + d.closest.traverse_s + d.shadow.traverse_s,
+                        c + d.closest.cluster_s + d.shadow.cluster_s,
+                    )
+                });
+        modes.push(ModeResult {
+            mode: mode.name().into(),
+            end_to_end_rays_per_s: stats.totals.rays_per_s,
+            trace_rays_per_s: (mode != Mode::Classic).then(|| rays as f64 / traverse_s.max(1e-9)),
+            cluster_s,
+            stats,
+        });
+        images.push(out.film.pixels());
+    }
+    let identical_images = images.windows(2).all(|w| {
+        w[0].iter()
+            .zip(&w[1])
+            .all(|(a, b)| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()))
+    });
+    Ok(SceneResult {
+        scene: name.into(),
+        triangles,
+        bvh_build_s: prepared.bvh_build_s,
+        identical_images,
+        modes,
+    })
+}
+
+fn markdown(report: &BenchReport) -> String {
+    let mut md = format!(
+        "Machine: {}\nCommand: `{}`\nDate: {}\nSettings: {}\n\n",
+        report.machine, report.command, report.date, report.settings
+    );
+    md.push_str("| scene | triangles | mode | end-to-end Mrays/s | trace Mrays/s | cluster s | identical |\n|---|---:|---|---:|---:|---:|---|\n");
+    for s in &report.scenes {
+        for m in &s.modes {
+            md.push_str(&format!(
+                "| {} | {} | {} | {:.2} | {} | {:.3} | {} |\n",
+                s.scene,
+                s.triangles,
+                m.mode,
+                m.end_to_end_rays_per_s / 1e6,
+                m.trace_rays_per_s
+                    .map_or("n/a".into(), |r| format!("{:.2}", r / 1e6)),
+                m.cluster_s,
+                s.identical_images
+            ));
+        }
+    }
+    md.push_str("\nPer depth (closest-hit rays; clustered mode unless noted):\n\n| scene | depth | rays | nodes/ray (wavefront) | nodes/ray (clustered) | tris/ray | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    for s in &report.scenes {
+        let wf = s.modes.iter().find(|m| m.mode == "wavefront");
+        let cl = s.modes.iter().find(|m| m.mode == "clustered");
+        if let (Some(wf), Some(cl)) = (wf, cl) {
+            for (w, c) in wf.stats.depths.iter().zip(&cl.stats.depths) {
+                let mean = c.closest.rays as f64 / c.closest.clusters.max(1) as f64;
+                md.push_str(&format!(
+                    "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:?} |\n",
+                    s.scene,
+                    c.depth,
+                    c.closest.rays,
+                    w.node_tests_per_ray,
+                    c.node_tests_per_ray,
+                    c.tri_tests_per_ray,
+                    c.closest.clusters,
+                    mean,
+                    c.closest.cluster_sizes.counts
+                ));
+            }
+        }
+    }
+    md
+}
+
+/// Runs the benchmark.
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let pool = crate::cli::thread_pool(args.threads)?;
+    let size = args.size.unwrap_or(if args.quick { 96 } else { 192 });
+    let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
+    let settings = RenderSettings {
+        width: size,
+        height: size,
+        spp,
+        max_depth: 5,
+        ..RenderSettings::default()
+    };
+    let mut scenes: Vec<(String, Box<dyn Fn() -> Scene + Sync>)> = vec![(
+        "cornell-box".into(),
+        Box::new(|| procedural::cornell_box().to_scene()),
+    )];
+    let sizes: &[usize] = if args.quick {
+        &[10_000, 100_000]
+    } else {
+        &[10_000, 1_000_000, 5_000_000]
+    };
+    for &n in sizes {
+        scenes.push((
+            format!("spheres-{}k", n / 1000),
+            Box::new(move || procedural::cornell_spheres(n).to_scene()),
+        ));
+    }
+    let mut results = Vec::new();
+    for (name, make) in &scenes {
+        let scene = make();
+        let r = pool.install(|| bench_scene(name, scene, &settings))?;
+        results.push(r);
+    }
+    let report = BenchReport {
+        machine: machine(),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        date: utc_date(),
+        settings: format!(
+            "{size}x{size}, {spp} spp, max depth {}, {} threads",
+            settings.max_depth,
+            pool.current_num_threads()
+        ),
+        scenes: results,
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    crate::cli::write_json(&args.out.join("bench.json"), &report)?;
+    let md = markdown(&report);
+    clustrace_common::film::write_atomically(&args.out.join("bench.md"), |tmp| {
+        std::fs::write(tmp, &md).map_err(|source| clustrace_common::Error::Io {
+            path: args.out.join("bench.md"),
+            source,
+        })
+    })?;
+    println!("{md}");
+    Ok(())
+}

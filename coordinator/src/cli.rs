@@ -1,0 +1,314 @@
+//! The command line of `clustrace`: `render`, `scene` and `bench`. One config struct per
+//! subcommand, clap-derived; every field's doc comment is its `--help` text.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use glam::Vec3;
+
+use clustrace_common::film;
+use clustrace_common::gltf_load;
+
+use crate::backend::LocalBackend;
+use crate::cluster::ClusterParams;
+use crate::render::{self, Mode, Prepared, RenderSettings};
+
+/// Distributed path tracer with deferred, clustered tracing of secondary rays.
+#[derive(Debug, Parser)]
+#[command(name = "clustrace", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Render a glTF scene to an EXR image (and optionally a PNG preview).
+    Render(RenderArgs),
+    /// Write one of the built-in scenes as a glTF file.
+    Scene(SceneArgs),
+    /// Run the benchmark: classic vs wavefront vs clustered on the same rays and BVH.
+    Bench(crate::bench::BenchArgs),
+}
+
+/// Options of `clustrace render`.
+#[derive(Debug, Clone, clap::Args, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderArgs {
+    /// The scene: a .gltf or .glb file.
+    pub scene: PathBuf,
+    /// Output image, linear float OpenEXR (RGBA).
+    #[arg(short, long, env = "CLUSTRACE_OUTPUT")]
+    pub output: PathBuf,
+    /// Also write an 8-bit sRGB PNG preview here.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Samples per pixel.
+    #[arg(long, default_value_t = 16)]
+    pub spp: u32,
+    /// Image width in pixels.
+    #[arg(long, default_value_t = 512)]
+    pub width: u32,
+    /// Image height in pixels.
+    #[arg(long, default_value_t = 512)]
+    pub height: u32,
+    /// Bounce limit: 1 is direct lighting only (emission seen by the camera always counts).
+    #[arg(long, default_value_t = 7)]
+    pub max_depth: u32,
+    /// Seed of the random numbers: same seed, scene and settings give the same image.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Render loop: classic (path by path), wavefront (depth by depth) or clustered.
+    #[arg(long, value_enum, default_value_t = Mode::Clustered)]
+    pub mode: Mode,
+    /// Worker threads (default: all cores).
+    #[arg(long, env = "CLUSTRACE_THREADS")]
+    pub threads: Option<usize>,
+    /// Write render statistics as JSON here (schema in the README).
+    #[arg(long)]
+    pub stats_json: Option<PathBuf>,
+    /// Index of the scene camera to render through (default: the first, else a camera
+    /// framing the scene).
+    #[arg(long)]
+    pub camera: Option<usize>,
+    /// Uniform background radiance as R,G,B.
+    #[arg(long, value_parser = parse_rgb, default_value = "0,0,0")]
+    #[serde(skip)]
+    pub background: Rgb,
+    /// Clustering: solid angle ε of a direction bin, in steradians.
+    #[arg(long, default_value_t = 0.05)]
+    pub cluster_eps: f32,
+    /// Clustering: origin cells per axis as a power of two (Morton level).
+    #[arg(long, default_value_t = 4)]
+    pub cluster_cell: u32,
+    /// Clustering: clusters below this size merge with their sorted neighbours.
+    #[arg(long, default_value_t = 32)]
+    pub cluster_min: u32,
+    /// Clustering: clusters above this size are split.
+    #[arg(long, default_value_t = 4096)]
+    pub cluster_max: u32,
+    /// Most paths in flight per pass (bounds memory; never changes the image).
+    #[arg(long, default_value_t = 1 << 20)]
+    pub paths_in_flight: usize,
+    /// Log the scene's contents and the render's progress.
+    #[arg(short, long)]
+    pub verbose: bool,
+}
+
+/// An RGB triple from the command line.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Rgb(pub Vec3);
+
+fn parse_rgb(s: &str) -> std::result::Result<Rgb, String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let values: Vec<f32> = parts.iter().filter_map(|p| p.trim().parse().ok()).collect();
+    match values[..] {
+        [r, g, b] if parts.len() == 3 && values.iter().all(|v| v.is_finite() && *v >= 0.0) => {
+            Ok(Rgb(Vec3::new(r, g, b)))
+        }
+        _ => Err(format!(
+            "expected R,G,B with three finite non-negative numbers, got '{s}'"
+        )),
+    }
+}
+
+/// Options of `clustrace scene`.
+#[derive(Debug, clap::Args)]
+pub struct SceneArgs {
+    /// Which scene: cornell (the bundled Cornell box) or furnace.
+    #[arg(value_parser = ["cornell", "furnace"])]
+    pub name: String,
+    /// Where to write it (.gltf, buffer embedded).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+impl RenderArgs {
+    /// The render settings these options describe.
+    pub fn settings(&self) -> RenderSettings {
+        RenderSettings {
+            width: self.width,
+            height: self.height,
+            spp: self.spp,
+            max_depth: self.max_depth,
+            seed: self.seed,
+            mode: self.mode,
+            camera: self.camera,
+            background: self.background.0,
+            cluster: ClusterParams {
+                dir_bins: ClusterParams::dir_bins_for_solid_angle(self.cluster_eps),
+                origin_level: self.cluster_cell,
+                min_size: self.cluster_min,
+                max_size: self.cluster_max,
+            },
+            max_paths_in_flight: self.paths_in_flight,
+            ..RenderSettings::default()
+        }
+    }
+}
+
+/// Runs `clustrace` with the process's arguments; errors are printed with their causes.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let verbose = matches!(&cli.command, Command::Render(a) if a.verbose);
+    init_logging(verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(verbose: bool) {
+    let default = if verbose { "info" } else { "warn" };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+/// Runs one parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Render(args) => render_command(&args),
+        Command::Scene(args) => scene_command(&args),
+        Command::Bench(args) => crate::bench::run(&args),
+    }
+}
+
+fn scene_command(args: &SceneArgs) -> Result<()> {
+    let builder = match args.name.as_str() {
+        "cornell" => clustrace_common::procedural::cornell_box(),
+        _ => clustrace_common::procedural::furnace(0.5, 1.0),
+    };
+    let text = builder.to_gltf();
+    film::write_atomically(&args.output, |tmp| {
+        std::fs::write(tmp, &text).map_err(|source| clustrace_common::Error::Io {
+            path: args.output.clone(),
+            source,
+        })
+    })?;
+    Ok(())
+}
+
+/// A thread pool of `threads` threads (all cores when `None`).
+pub fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    if threads == Some(0) {
+        bail!("--threads must be at least 1");
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .build()
+        .context("cannot start the thread pool")
+}
+
+fn render_command(args: &RenderArgs) -> Result<()> {
+    let settings = args.settings();
+    // Refuse unwritable outputs before any work, so nothing is lost at the end.
+    for path in [
+        Some(&args.output),
+        args.png.as_ref(),
+        args.stats_json.as_ref(),
+    ]
+    .into_iter()
+    .flatten()
+    {
+        film::check_writable(path)
+            .with_context(|| format!("cannot write output {}", path.display()))?;
+    }
+    let pool = thread_pool(args.threads)?;
+    let start = Instant::now();
+    let loaded = gltf_load::load(&args.scene)?;
+    let load_s = start.elapsed().as_secs_f64();
+    let prepared = Prepared::new(loaded.scene);
+    tracing::info!(
+        "{}: {} triangles, {} materials, {} textures, {} lights ({} punctual), {} cameras; BVH {} nodes in {:.2} s",
+        args.scene.display(),
+        prepared.scene.triangle_count(),
+        prepared.scene.materials.len(),
+        prepared.scene.textures.len(),
+        prepared.lights.len(),
+        prepared.scene.punctual_lights.len(),
+        prepared.scene.cameras.len(),
+        prepared.bvh.node_count(),
+        prepared.bvh_build_s
+    );
+    if prepared.lights.is_empty() && settings.background == Vec3::ZERO {
+        tracing::warn!(
+            "{}: nothing emits light and the background is black: the image is black",
+            args.scene.display()
+        );
+    }
+    let backend = LocalBackend::new(prepared.bvh.clone());
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let bar = indicatif::ProgressBar::new(
+            u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
+        );
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:40}] {percent}% paths, eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        bar
+    });
+    let progress = |done: u64, _total: u64| {
+        if let Some(b) = &bar {
+            b.set_position(done);
+        }
+    };
+    let output = pool.install(|| render::render(&prepared, &settings, &backend, &progress))?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let mut stats = output.stats;
+    stats.scene = crate::stats::SceneStats {
+        path: args.scene.display().to_string(),
+        triangles: prepared.scene.triangle_count() as u64,
+        lights: prepared.lights.len() as u64,
+        punctual_lights: prepared.scene.punctual_lights.len() as u64,
+        bvh_nodes: prepared.bvh.node_count() as u64,
+        bvh_bytes: prepared.bvh.memory_bytes() as u64,
+        load_s,
+        bvh_build_s: prepared.bvh_build_s,
+    };
+    let pixels = output.film.pixels();
+    film::write_exr(&args.output, settings.width, settings.height, &pixels)?;
+    if let Some(png) = &args.png {
+        film::write_png(png, settings.width, settings.height, &pixels)?;
+    }
+    if let Some(path) = &args.stats_json {
+        write_json(path, &stats)?;
+    }
+    tracing::info!(
+        "rendered {} rays + {} shadow rays in {:.2} s ({:.2} M rays/s)",
+        stats.totals.rays,
+        stats.totals.shadow_rays,
+        stats.totals.render_s,
+        stats.totals.rays_per_s / 1e6
+    );
+    Ok(())
+}
+
+/// Writes `value` as pretty JSON to `path`, atomically.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).context("cannot serialize statistics")?;
+    film::write_atomically(path, |tmp| {
+        std::fs::write(tmp, &text).map_err(|source| clustrace_common::Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    })?;
+    Ok(())
+}

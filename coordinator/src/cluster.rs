@@ -1,0 +1,304 @@
+//! Clustering of one depth's rays: pure, synchronous and free of I/O.
+//!
+//! A ray's key is (direction bin, origin cell). The direction is mapped to the unit square
+//! with the octahedral map and binned on an N×N grid, so each bin covers a solid angle of
+//! about 4π/N² (the paper's ε; `dir_bins` = N). The origin is quantized inside the scene
+//! bounds to a 2^level grid per axis and its Morton code taken (the ray's "place of birth").
+//! Keys are radix-sorted (LSD, 8-bit digits, only over the bits in use) together with the ray
+//! ids, and the sorted runs of equal keys are cut into clusters: a run longer than
+//! `max_size` is split, and runs shorter than `min_size` are merged with their sorted
+//! neighbours until the cluster reaches `min_size`.
+//!
+//! Clustering only reorders: every input id appears exactly once in the output order.
+
+use glam::{Vec2, Vec3};
+
+use clustrace_common::ray::Ray;
+use clustrace_common::trace::Cluster;
+
+/// How rays are grouped.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct ClusterParams {
+    /// N: the direction grid is N×N bins over the octahedral map (ε ≈ 4π/N² sr).
+    pub dir_bins: u32,
+    /// Bits per axis of the origin grid (2^level cells per axis).
+    pub origin_level: u32,
+    /// Clusters smaller than this are merged with their sorted neighbours.
+    pub min_size: u32,
+    /// Clusters larger than this are split.
+    pub max_size: u32,
+}
+
+impl Default for ClusterParams {
+    fn default() -> Self {
+        ClusterParams {
+            dir_bins: 16,
+            origin_level: 4,
+            min_size: 32,
+            max_size: 4096,
+        }
+    }
+}
+
+impl ClusterParams {
+    /// The grid size N whose bins cover at most the solid angle `epsilon` (steradians).
+    pub fn dir_bins_for_solid_angle(epsilon: f32) -> u32 {
+        ((4.0 * std::f32::consts::PI / epsilon).sqrt().ceil() as u32).clamp(1, 1 << 12)
+    }
+
+    /// The solid angle of one direction bin, on average.
+    pub fn solid_angle(&self) -> f32 {
+        4.0 * std::f32::consts::PI / (self.dir_bins * self.dir_bins) as f32
+    }
+}
+
+/// The rays of one depth in cluster order.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Clustering {
+    /// Ray ids, cluster after cluster.
+    pub order: Vec<u32>,
+    /// Ranges of `order`.
+    pub clusters: Vec<Cluster>,
+}
+
+/// The octahedral map of a unit direction onto [0, 1]².
+pub fn octahedral(d: Vec3) -> Vec2 {
+    let l1 = d.x.abs() + d.y.abs() + d.z.abs();
+    let (x, y) = (d.x / l1, d.y / l1);
+    let (x, y) = if d.z < 0.0 {
+        ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum())
+    } else {
+        (x, y)
+    };
+    Vec2::new(x * 0.5 + 0.5, y * 0.5 + 0.5)
+}
+
+/// Spreads the low 21 bits of `v` to every third bit.
+fn spread3(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | x << 32) & 0x1f_0000_0000_ffff;
+    x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    x = (x | x << 2) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// The Morton code of a cell `(x, y, z)` (each below 2^21).
+pub fn morton3(x: u32, y: u32, z: u32) -> u64 {
+    spread3(u64::from(x)) | spread3(u64::from(y)) << 1 | spread3(u64::from(z)) << 2
+}
+
+/// The cluster key of `ray` for scene bounds `(lo, hi)`.
+pub fn key(ray: &Ray, lo: Vec3, hi: Vec3, params: &ClusterParams) -> u64 {
+    let n = params.dir_bins;
+    let uv = octahedral(ray.dir);
+    let bx = ((uv.x * n as f32) as u32).min(n - 1);
+    let by = ((uv.y * n as f32) as u32).min(n - 1);
+    let dir_bin = u64::from(by * n + bx);
+    let cells = 1u32 << params.origin_level;
+    let rel = ((ray.origin - lo) / (hi - lo).max(Vec3::splat(1e-30))).clamp(Vec3::ZERO, Vec3::ONE);
+    let q = |c: f32| ((c * cells as f32) as u32).min(cells - 1);
+    let cell = morton3(q(rel.x), q(rel.y), q(rel.z));
+    dir_bin << (3 * params.origin_level) | cell
+}
+
+/// Number of bits a key of `params` uses.
+pub fn key_bits(params: &ClusterParams) -> u32 {
+    let dir = u64::from(params.dir_bins) * u64::from(params.dir_bins);
+    (64 - (dir.max(2) - 1).leading_zeros()) + 3 * params.origin_level
+}
+
+/// Sorts `(key, id)` pairs by key with an LSD radix sort over the low `bits` bits; stable,
+/// so equal keys keep their ids' input order.
+pub fn radix_sort(pairs: &mut Vec<(u64, u32)>, bits: u32) {
+    let mut tmp = vec![(0u64, 0u32); pairs.len()];
+    let mut shift = 0;
+    while shift < bits {
+        let mut counts = [0usize; 257];
+        for &(k, _) in pairs.iter() {
+            counts[((k >> shift) & 0xff) as usize + 1] += 1;
+        }
+        for i in 0..256 {
+            counts[i + 1] += counts[i];
+        }
+        for &p in pairs.iter() {
+            let d = ((p.0 >> shift) & 0xff) as usize;
+            tmp[counts[d]] = p;
+            counts[d] += 1;
+        }
+        std::mem::swap(pairs, &mut tmp);
+        shift += 8;
+    }
+}
+
+/// Clusters the rays `ids` (indices into `rays`) for scene bounds `(lo, hi)`.
+pub fn cluster(
+    rays: &[Ray],
+    ids: &[u32],
+    lo: Vec3,
+    hi: Vec3,
+    params: &ClusterParams,
+) -> Clustering {
+    let mut pairs: Vec<(u64, u32)> = ids
+        .iter()
+        .map(|&id| (key(&rays[id as usize], lo, hi, params), id))
+        .collect();
+    radix_sort(&mut pairs, key_bits(params));
+    let order: Vec<u32> = pairs.iter().map(|&(_, id)| id).collect();
+    let clusters = cut(&pairs, params.min_size.max(1), params.max_size.max(1));
+    Clustering { order, clusters }
+}
+
+/// Cuts sorted pairs into clusters: equal-key runs, split above `max`, merged below `min`.
+fn cut(pairs: &[(u64, u32)], min: u32, max: u32) -> Vec<Cluster> {
+    let mut clusters = Vec::new();
+    let mut start = 0usize;
+    let mut open: Option<Cluster> = None;
+    while start < pairs.len() {
+        let k = pairs[start].0;
+        let mut end = start + 1;
+        while end < pairs.len() && pairs[end].0 == k {
+            end += 1;
+        }
+        // A run becomes one or more pieces of at most `max`.
+        let mut s = start;
+        while s < end {
+            let len = (end - s).min(max as usize) as u32;
+            match open.as_mut() {
+                Some(c) if c.len < min && c.len + len <= max => c.len += len,
+                _ => {
+                    clusters.extend(open.take());
+                    open = Some(Cluster {
+                        start: s as u32,
+                        len,
+                    });
+                }
+            }
+            s += len as usize;
+        }
+        start = end;
+    }
+    clusters.extend(open);
+    clusters
+}
+
+/// Fixed-size chunks of `n` rays in input order: the work units of unclustered wavefront
+/// tracing (no reordering).
+pub fn chunks(n: usize, size: u32) -> Vec<Cluster> {
+    (0..n)
+        .step_by(size as usize)
+        .map(|s| Cluster {
+            start: s as u32,
+            len: (n - s).min(size as usize) as u32,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ray(o: Vec3, d: Vec3) -> Ray {
+        Ray {
+            origin: o,
+            dir: d.normalize(),
+            t_max: f32::INFINITY,
+        }
+    }
+
+    fn pseudo_rays(n: u32) -> Vec<Ray> {
+        (0..n)
+            .map(|i| {
+                let k = clustrace_common::rng::PathKey::new(5, i, 0);
+                let u = |d| k.uniform(0, d) * 2.0 - 1.0;
+                ray(Vec3::new(u(0), u(1), u(2)), Vec3::new(u(3), u(4), u(5)))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn clustering_is_a_permutation_with_sorted_keys_and_sizes_in_bounds() {
+        let rays = pseudo_rays(20_000);
+        let ids: Vec<u32> = (0..rays.len() as u32).rev().collect();
+        let params = ClusterParams {
+            dir_bins: 8,
+            origin_level: 2,
+            min_size: 16,
+            max_size: 64,
+        };
+        let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
+        let mut seen = c.order.clone();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..rays.len() as u32).collect::<Vec<_>>());
+        let keys: Vec<u64> = c
+            .order
+            .iter()
+            .map(|&i| key(&rays[i as usize], Vec3::splat(-1.0), Vec3::ONE, &params))
+            .collect();
+        assert!(keys.windows(2).all(|w| w[0] <= w[1]));
+        let mut next = 0;
+        for cl in &c.clusters {
+            assert_eq!(cl.start, next);
+            assert!(cl.len >= 1 && cl.len <= 64);
+            next += cl.len;
+        }
+        assert_eq!(next as usize, rays.len());
+        let small = c.clusters[..c.clusters.len() - 1]
+            .iter()
+            .filter(|cl| cl.len < 16)
+            .count();
+        assert_eq!(small, 0, "only the last cluster may stay below the minimum");
+    }
+
+    #[test]
+    fn equal_keys_stay_together_and_different_directions_separate() {
+        let mut rays = vec![ray(Vec3::ZERO, Vec3::X); 100];
+        rays.extend(vec![ray(Vec3::ZERO, -Vec3::X); 100]);
+        let ids: Vec<u32> = (0..200).collect();
+        let params = ClusterParams {
+            dir_bins: 4,
+            origin_level: 1,
+            min_size: 1,
+            max_size: 1000,
+        };
+        let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
+        assert_eq!(c.clusters.len(), 2);
+        assert_eq!(c.clusters[0].len, 100);
+    }
+
+    #[test]
+    fn radix_sort_matches_a_comparison_sort() {
+        let mut pairs: Vec<(u64, u32)> = (0..5000u32)
+            .map(|i| (u64::from(i.wrapping_mul(2_654_435_761)) % 100_003, i))
+            .collect();
+        let mut expected = pairs.clone();
+        expected.sort_by_key(|p| p.0);
+        radix_sort(&mut pairs, 17);
+        assert_eq!(pairs, expected);
+    }
+
+    #[test]
+    fn octahedral_map_covers_the_square_and_bins_match_epsilon() {
+        for d in [
+            Vec3::X,
+            -Vec3::X,
+            Vec3::Y,
+            -Vec3::Y,
+            Vec3::Z,
+            -Vec3::Z,
+            Vec3::ONE.normalize(),
+        ] {
+            let uv = octahedral(d);
+            assert!(
+                (0.0..=1.0).contains(&uv.x) && (0.0..=1.0).contains(&uv.y),
+                "{d}"
+            );
+        }
+        let n = ClusterParams::dir_bins_for_solid_angle(0.05);
+        assert!(4.0 * std::f32::consts::PI / (n * n) as f32 <= 0.05);
+        assert_eq!(morton3(1, 0, 0), 1);
+        assert_eq!(morton3(0, 1, 0), 2);
+        assert_eq!(morton3(1, 1, 1), 7);
+    }
+}

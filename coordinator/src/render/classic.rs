@@ -1,0 +1,86 @@
+//! The classic loop, the paper's baseline: each path is traced, shaded and continued to its
+//! end before the next one starts; threads take paths in chunks. Rays are traced one at a
+//! time with the shared BVH routines, so hits are the same bits as in the other modes.
+
+use std::ops::Range;
+use std::time::Instant;
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use clustrace_common::bvh::{Bvh, TraceCounters};
+
+use super::path::ShadingContext;
+use super::path_pixel_sample;
+use crate::stats::RenderStats;
+
+/// Per-depth counters of one thread: (closest, shadow) per depth.
+type DepthCounters = Vec<(TraceCounters, TraceCounters)>;
+
+/// Renders paths `range` of an image of `pixels` pixels; returns (pixel, radiance, alpha)
+/// in path order.
+pub fn render_pass(
+    ctx: &ShadingContext,
+    bvh: &Bvh,
+    range: Range<u64>,
+    pixels: u64,
+    stats: &mut RenderStats,
+) -> Vec<(u32, Vec3, f32)> {
+    let start = Instant::now();
+    let ids: Vec<u64> = range.collect();
+    let (samples, counters): (Vec<Vec<(u32, Vec3, f32)>>, Vec<DepthCounters>) = ids
+        .par_chunks(1024)
+        .map(|chunk| {
+            let mut counters: DepthCounters = Vec::new();
+            let out = chunk
+                .iter()
+                .map(|&p| trace_path(ctx, bvh, p, pixels, &mut counters))
+                .collect();
+            (out, counters)
+        })
+        .unzip();
+    let mut n_depths = 0;
+    for thread in &counters {
+        for (depth, (closest, shadow)) in thread.iter().enumerate() {
+            let d = stats.depth(depth as u32);
+            d.closest.add_trace(closest, &[]);
+            d.shadow.add_trace(shadow, &[]);
+            n_depths = n_depths.max(depth + 1);
+        }
+    }
+    // Classic mode cannot separate stages in time: the pass time is booked as traversal of
+    // depth 0, the other stage times stay zero.
+    stats.depth(0).closest.traverse_s += start.elapsed().as_secs_f64();
+    // In flight per path: its id and its (pixel, radiance, alpha) result.
+    let per_path = (size_of::<u64>() + size_of::<(u32, Vec3, f32)>()) as f64;
+    stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
+    samples.into_iter().flatten().collect()
+}
+
+fn trace_path(
+    ctx: &ShadingContext,
+    bvh: &Bvh,
+    p: u64,
+    pixels: u64,
+    counters: &mut DepthCounters,
+) -> (u32, Vec3, f32) {
+    let (pixel, sample) = path_pixel_sample(p, pixels);
+    let (mut state, mut ray) = ctx.camera_path(pixel, sample);
+    loop {
+        let depth = state.depth as usize;
+        if counters.len() <= depth {
+            counters.resize(depth + 1, Default::default());
+        }
+        let hit = bvh.closest(&ray, &mut counters[depth].0);
+        let result = ctx.shade(&mut state, &ray, &hit);
+        if let Some((shadow_ray, contribution)) = result.shadow
+            && !bvh.occluded(&shadow_ray, &mut counters[depth].1)
+        {
+            state.radiance += contribution;
+        }
+        match result.next {
+            Some(next) => ray = next,
+            None => return (state.pixel, state.radiance, state.alpha),
+        }
+    }
+}

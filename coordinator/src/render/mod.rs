@@ -1,0 +1,266 @@
+//! Rendering a frame: the settings, the passes, and the three loops that must agree to the
+//! bit: `classic` (each path to its end, per thread), `wavefront` (per depth: generate all
+//! rays, trace them, shade them) and `clustered` (wavefront with each depth's rays, and
+//! shadow rays, grouped into clusters by direction and origin before tracing).
+//!
+//! Paths are numbered `p = sample · pixels + pixel` and processed in passes of at most
+//! `max_paths_in_flight` consecutive paths; the film receives each pass's samples in path
+//! order, so every pixel sums its samples in increasing sample order whatever the mode, the
+//! thread count or the pass size.
+
+pub mod classic;
+pub mod path;
+pub mod wavefront;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use glam::Vec3;
+
+use clustrace_common::bvh::Bvh;
+use clustrace_common::camera::{Camera, CameraDesc};
+use clustrace_common::film::Film;
+use clustrace_common::light::LightSet;
+use clustrace_common::scene::Scene;
+use clustrace_common::trace::TraceBackend;
+
+use crate::cluster::ClusterParams;
+use crate::stats::RenderStats;
+use path::ShadingContext;
+
+/// Which loop renders.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Each path traced to its end before the next (the paper's baseline).
+    Classic,
+    /// Per depth: all rays generated as data, traced, then shaded; no clustering.
+    Wavefront,
+    /// Wavefront, with each depth's rays traced cluster by cluster.
+    Clustered,
+}
+
+impl Mode {
+    /// The lowercase name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Classic => "classic",
+            Mode::Wavefront => "wavefront",
+            Mode::Clustered => "clustered",
+        }
+    }
+}
+
+/// Everything that determines the image, besides the scene.
+#[derive(Clone, Debug)]
+pub struct RenderSettings {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Samples per pixel.
+    pub spp: u32,
+    /// Bounce limit (1 = direct lighting only).
+    pub max_depth: u32,
+    /// Seed of the random numbers.
+    pub seed: u64,
+    /// The loop.
+    pub mode: Mode,
+    /// Index of the scene camera to use; `None` = the first, or a framing camera.
+    pub camera: Option<usize>,
+    /// Radiance of paths that leave the scene.
+    pub background: Vec3,
+    /// Depth from which Russian roulette may end paths.
+    pub rr_depth: u32,
+    /// How rays are clustered (clustered mode).
+    pub cluster: ClusterParams,
+    /// Work-unit size of unclustered wavefront tracing.
+    pub chunk_size: u32,
+    /// Most paths in flight in one pass.
+    pub max_paths_in_flight: usize,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        RenderSettings {
+            width: 512,
+            height: 512,
+            spp: 16,
+            max_depth: 7,
+            seed: 0,
+            mode: Mode::Clustered,
+            camera: None,
+            background: Vec3::ZERO,
+            rr_depth: 3,
+            cluster: ClusterParams::default(),
+            chunk_size: 256,
+            max_paths_in_flight: 1 << 20,
+        }
+    }
+}
+
+/// A scene ready to render: its BVH and lights.
+pub struct Prepared {
+    /// The scene.
+    pub scene: Scene,
+    /// Its BVH.
+    pub bvh: Arc<Bvh>,
+    /// Its lights.
+    pub lights: LightSet,
+    /// Seconds the BVH took to build.
+    pub bvh_build_s: f64,
+}
+
+impl Prepared {
+    /// Builds the BVH and the light set of `scene`.
+    pub fn new(scene: Scene) -> Prepared {
+        let start = Instant::now();
+        let bvh = Arc::new(Bvh::build(&scene.positions));
+        let bvh_build_s = start.elapsed().as_secs_f64();
+        let lights = LightSet::new(&scene);
+        Prepared {
+            scene,
+            bvh,
+            lights,
+            bvh_build_s,
+        }
+    }
+}
+
+/// The result of a render.
+pub struct RenderOutput {
+    /// The film.
+    pub film: Film,
+    /// What was measured.
+    pub stats: RenderStats,
+}
+
+/// Errors of the settings.
+#[derive(Debug, thiserror::Error)]
+pub enum SettingsError {
+    /// A value is out of range.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl RenderSettings {
+    /// Checks ranges before any work starts.
+    pub fn validate(&self, scene: &Scene) -> Result<(), SettingsError> {
+        let bad = |m: String| Err(SettingsError::Invalid(m));
+        if self.width == 0
+            || self.height == 0
+            || u64::from(self.width) * u64::from(self.height) > 1 << 28
+        {
+            return bad(format!(
+                "resolution {}x{} must be at least 1x1 and at most 2^28 pixels",
+                self.width, self.height
+            ));
+        }
+        if self.spp == 0 {
+            return bad("--spp must be at least 1".into());
+        }
+        if self.rr_depth == 0 {
+            return bad("russian roulette depth must be at least 1".into());
+        }
+        if !self.background.is_finite() || self.background.min_element() < 0.0 {
+            return bad(format!(
+                "--background {} must be finite and non-negative",
+                self.background
+            ));
+        }
+        if let Some(c) = self.camera
+            && c >= scene.cameras.len()
+        {
+            return bad(format!(
+                "--camera {c}: the scene has {} camera(s)",
+                scene.cameras.len()
+            ));
+        }
+        if self.cluster.dir_bins == 0
+            || self.cluster.origin_level > 10
+            || self.cluster.max_size == 0
+        {
+            return bad(
+                "cluster parameters: direction bins >= 1, origin level <= 10, max size >= 1".into(),
+            );
+        }
+        if self.max_paths_in_flight == 0 {
+            return bad("paths in flight must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    fn camera(&self, scene: &Scene) -> Camera {
+        let desc = match self.camera {
+            Some(i) => scene.cameras[i],
+            None => scene.cameras.first().copied().unwrap_or_else(|| {
+                let (lo, hi) = scene.bounds();
+                CameraDesc::framing(lo, hi)
+            }),
+        };
+        Camera::new(&desc, self.width, self.height)
+    }
+}
+
+/// Renders `prepared` with `settings`; `backend` traces for the wavefront modes (classic
+/// mode traces with the BVH directly, per ray). `progress(done, total)` is called after
+/// each pass with counts of paths.
+pub fn render(
+    prepared: &Prepared,
+    settings: &RenderSettings,
+    backend: &dyn TraceBackend,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<RenderOutput, SettingsError> {
+    settings.validate(&prepared.scene)?;
+    let ctx = ShadingContext {
+        scene: &prepared.scene,
+        lights: &prepared.lights,
+        camera: settings.camera(&prepared.scene),
+        width: settings.width,
+        max_depth: settings.max_depth,
+        rr_depth: settings.rr_depth,
+        background: settings.background,
+        seed: settings.seed,
+    };
+    let pixels = u64::from(settings.width) * u64::from(settings.height);
+    let total = pixels * u64::from(settings.spp);
+    let mut film = Film::new(settings.width, settings.height);
+    let mut stats = RenderStats {
+        schema: 1,
+        mode: settings.mode.name().into(),
+        ..RenderStats::default()
+    };
+    let start = Instant::now();
+    let mut first = 0u64;
+    while first < total {
+        let count = (total - first).min(settings.max_paths_in_flight as u64);
+        let range = first..first + count;
+        let samples = match settings.mode {
+            Mode::Classic => classic::render_pass(&ctx, &prepared.bvh, range, pixels, &mut stats),
+            Mode::Wavefront | Mode::Clustered => {
+                wavefront::render_pass(&ctx, settings, backend, range, pixels, &mut stats)
+            }
+        };
+        for (pixel, radiance, alpha) in samples {
+            if radiance.is_finite() {
+                film.add(pixel, radiance, alpha);
+            } else {
+                stats.totals.nonfinite_samples += 1;
+                film.add(pixel, Vec3::ZERO, alpha);
+            }
+        }
+        stats.totals.passes += 1;
+        stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(count);
+        first += count;
+        progress(first, total);
+    }
+    stats.finish(start.elapsed().as_secs_f64());
+    Ok(RenderOutput { film, stats })
+}
+
+/// The pixel and sample of path `p` for an image of `pixels` pixels.
+pub(crate) fn path_pixel_sample(p: u64, pixels: u64) -> (u32, u32) {
+    ((p % pixels) as u32, (p / pixels) as u32)
+}

@@ -1,0 +1,175 @@
+//! The per-path stages of the integrator, shared by the classic and the wavefront loops so
+//! that both compute the same bits: camera ray generation, shading of a hit (emission with
+//! MIS, next-event estimation, BSDF sampling, Russian roulette) and the resolution of a
+//! shadow ray. No function here traces a ray: tracing is the caller's business.
+//!
+//! Unidirectional path tracing with next-event estimation; bounces are counted as in
+//! pbrt-v4: `max_depth` = 1 is direct lighting only, emission seen straight from the camera
+//! always counts. Russian roulette starts at `rr_depth` and keeps a path with probability
+//! `min(1, max throughput component)`, dividing by it (unbiased).
+
+use glam::Vec3;
+
+use clustrace_common::bsdf::Bsdf;
+use clustrace_common::camera::Camera;
+use clustrace_common::light::LightSet;
+use clustrace_common::ray::{Hit, Ray, spawn_ray};
+use clustrace_common::rng::{PathKey, dim};
+use clustrace_common::sampling::{Frame, power_heuristic};
+use clustrace_common::scene::Scene;
+
+/// The state of one path between stages; `path id` is its index in the pass.
+#[derive(Clone, Copy, Debug)]
+pub struct PathState {
+    /// The pixel the path belongs to.
+    pub pixel: u32,
+    /// The path's random-number key (pixel, sample, seed).
+    pub key: PathKey,
+    /// Product of BSDF weights so far.
+    pub throughput: Vec3,
+    /// Radiance gathered so far.
+    pub radiance: Vec3,
+    /// Whether the camera ray hit geometry.
+    pub alpha: f32,
+    /// The depth of the next hit to shade (0 = the camera ray's hit).
+    pub depth: u32,
+    /// The solid-angle pdf of the BSDF sample that made the current ray (for MIS).
+    pub bsdf_pdf: f32,
+}
+
+/// What shading a hit asks for next.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ShadeResult {
+    /// A shadow ray and the radiance it adds if unoccluded.
+    pub shadow: Option<(Ray, Vec3)>,
+    /// The next ray of the path, if it continues.
+    pub next: Option<Ray>,
+}
+
+/// Everything shading reads; shared by all paths of a render.
+pub struct ShadingContext<'a> {
+    /// The scene.
+    pub scene: &'a Scene,
+    /// Its lights.
+    pub lights: &'a LightSet,
+    /// The camera.
+    pub camera: Camera,
+    /// Image width (pixels are numbered row by row).
+    pub width: u32,
+    /// Bounce limit.
+    pub max_depth: u32,
+    /// First depth at which Russian roulette may end a path.
+    pub rr_depth: u32,
+    /// Radiance of paths that leave the scene.
+    pub background: Vec3,
+    /// The seed.
+    pub seed: u64,
+}
+
+impl ShadingContext<'_> {
+    /// The path of sample `sample` of pixel `pixel` and its camera ray (depth 0).
+    pub fn camera_path(&self, pixel: u32, sample: u32) -> (PathState, Ray) {
+        let key = PathKey::new(self.seed, pixel, sample);
+        let [jx, jy] = key.uniform2(0, dim::PIXEL_X);
+        let (x, y) = (
+            (pixel % self.width) as f32 + jx,
+            (pixel / self.width) as f32 + jy,
+        );
+        let state = PathState {
+            pixel,
+            key,
+            throughput: Vec3::ONE,
+            radiance: Vec3::ZERO,
+            alpha: 0.0,
+            depth: 0,
+            bsdf_pdf: 0.0,
+        };
+        (state, self.camera.ray(x, y))
+    }
+
+    /// Shades the closest hit `hit` of `ray`, the current ray of `state`.
+    pub fn shade(&self, state: &mut PathState, ray: &Ray, hit: &Hit) -> ShadeResult {
+        let depth = state.depth;
+        if !hit.is_hit() {
+            state.radiance += state.throughput * self.background;
+            return ShadeResult::default();
+        }
+        if depth == 0 {
+            state.alpha = 1.0;
+        }
+        let hp = self.scene.hit_point(hit.prim, hit.u, hit.v);
+        let wo_world = -ray.dir;
+        // Emission, weighted against light sampling unless seen from the camera.
+        let front = wo_world.dot(hp.ng) > 0.0;
+        if hp.surface.emission != Vec3::ZERO && (front || hp.double_sided) {
+            let weight = if depth == 0 {
+                1.0
+            } else {
+                let light_pdf =
+                    self.lights
+                        .pdf_triangle(hit.prim, hit.t, wo_world.dot(hp.ng).abs());
+                power_heuristic(state.bsdf_pdf, light_pdf)
+            };
+            state.radiance += state.throughput * hp.surface.emission * weight;
+        }
+        if depth >= self.max_depth {
+            return ShadeResult::default();
+        }
+        // Two-sided shading: the frame faces the side the ray came from.
+        let (ng, ns) = if front {
+            (hp.ng, hp.ns)
+        } else {
+            (-hp.ng, -hp.ns)
+        };
+        let frame = Frame::from_normal(ns);
+        let bsdf = Bsdf::new(&hp.surface);
+        let wo = frame.to_local(wo_world);
+        let key = state.key;
+
+        let mut result = ShadeResult::default();
+        if let Some(ls) = self.lights.sample(
+            self.scene,
+            hp.p,
+            ng,
+            key.uniform(depth, dim::LIGHT_PICK),
+            key.uniform2(depth, dim::LIGHT_U),
+        ) {
+            let wi = frame.to_local(ls.wi);
+            let f = bsdf.eval(wo, wi) * wi.z.abs();
+            if f != Vec3::ZERO && ls.pdf > 0.0 {
+                let weight = if ls.is_delta {
+                    1.0
+                } else {
+                    power_heuristic(ls.pdf, bsdf.pdf(wo, wi))
+                };
+                let contribution = state.throughput * f * ls.li * (weight / ls.pdf);
+                if contribution != Vec3::ZERO {
+                    result.shadow = Some((ls.shadow_ray, contribution));
+                }
+            }
+        }
+
+        let Some(s) = bsdf.sample(
+            wo,
+            key.uniform(depth, dim::LOBE),
+            key.uniform2(depth, dim::BSDF_U),
+        ) else {
+            return result;
+        };
+        state.throughput *= s.f * (s.wi.z.abs() / s.pdf);
+        state.bsdf_pdf = s.pdf;
+        state.depth = depth + 1;
+        let max = state.throughput.max_element();
+        if !(max > 0.0) || !state.throughput.is_finite() {
+            return result;
+        }
+        if state.depth >= self.rr_depth && max < 1.0 {
+            if key.uniform(state.depth, dim::RR) >= max {
+                return result;
+            }
+            state.throughput /= max;
+        }
+        result.next = Some(spawn_ray(hp.p, ng, frame.to_world(s.wi)));
+        result
+    }
+}

@@ -1,0 +1,196 @@
+//! The wavefront loop (and, with clustering on, the paper's clustered loop): at each depth
+//! the stages run over all live paths of the pass, one after the other:
+//!
+//! ```text
+//! generate   camera rays for every path                         (depth 0 only)
+//! order      cluster the depth's rays, or keep them in path order in fixed chunks
+//! traverse   the backend traces them; hits are matched back to paths by ray id
+//! shade      emission, next-event estimation (shadow ray queued as data), BSDF sample
+//! shadow     order, trace and resolve the queued shadow rays the same way
+//! end        paths without a next ray retire; the others form the next depth
+//! ```
+//!
+//! Ray id = path id (index in the pass): every queue entry carries it and results are
+//! written back through it, never by position in a sorted order.
+
+use std::ops::Range;
+use std::time::Instant;
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use clustrace_common::ray::{Hit, Ray};
+use clustrace_common::trace::TraceBackend;
+
+use super::path::{PathState, ShadingContext};
+use super::{Mode, RenderSettings, path_pixel_sample};
+use crate::cluster::{self, Clustering};
+use crate::stats::{RayStats, RenderStats};
+
+/// Puts the rays `ids` in trace order: clusters in clustered mode, path order otherwise.
+fn order_rays(
+    settings: &RenderSettings,
+    bounds: (Vec3, Vec3),
+    rays: &[Ray],
+    ids: &[u32],
+) -> Clustering {
+    match settings.mode {
+        Mode::Clustered => cluster::cluster(rays, ids, bounds.0, bounds.1, &settings.cluster),
+        _ => Clustering {
+            order: ids.to_vec(),
+            clusters: cluster::chunks(ids.len(), settings.chunk_size),
+        },
+    }
+}
+
+/// One trace stage: order, trace with `trace`, scatter the results by ray id into `out`.
+fn trace_stage<T: Copy + Send + Default>(
+    settings: &RenderSettings,
+    bounds: (Vec3, Vec3),
+    rays: &[Ray],
+    ids: &[u32],
+    out: &mut [T],
+    stats: &mut RayStats,
+    trace: impl FnOnce(&Clustering, &mut [T]) -> clustrace_common::bvh::TraceCounters,
+) -> usize {
+    let t = Instant::now();
+    let clustering = order_rays(settings, bounds, rays, ids);
+    stats.cluster_s += t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mut sorted = vec![T::default(); clustering.order.len()];
+    let counters = trace(&clustering, &mut sorted);
+    for (&id, r) in clustering.order.iter().zip(&sorted) {
+        out[id as usize] = *r;
+    }
+    stats.traverse_s += t.elapsed().as_secs_f64();
+    stats.add_trace(&counters, &clustering.clusters);
+    // Bytes of the order, the sort pairs and the sorted results, per ray.
+    clustering.order.capacity() * 4
+        + clustering.order.len() * (12 + 16)
+        + sorted.capacity() * size_of::<T>()
+}
+
+/// Renders paths `range` of an image of `pixels` pixels; returns (pixel, radiance, alpha)
+/// in path order.
+pub fn render_pass(
+    ctx: &ShadingContext,
+    settings: &RenderSettings,
+    backend: &dyn TraceBackend,
+    range: Range<u64>,
+    pixels: u64,
+    stats: &mut RenderStats,
+) -> Vec<(u32, Vec3, f32)> {
+    let bounds = ctx.scene.bounds();
+    let n = (range.end - range.start) as usize;
+
+    // generate
+    let t = Instant::now();
+    let (mut states, mut rays): (Vec<PathState>, Vec<Ray>) = range
+        .into_par_iter()
+        .map(|p| {
+            let (pixel, sample) = path_pixel_sample(p, pixels);
+            ctx.camera_path(pixel, sample)
+        })
+        .unzip();
+    stats.depth(0).generate_s += t.elapsed().as_secs_f64();
+
+    let mut active: Vec<u32> = (0..n as u32).collect();
+    let mut alive = vec![true; n];
+    let mut hits = vec![Hit::MISS; n];
+    let mut shadow_rays = vec![
+        rays.first().copied().unwrap_or(Ray {
+            origin: Vec3::ZERO,
+            dir: Vec3::X,
+            t_max: 0.0
+        });
+        n
+    ];
+    let mut shadow_value = vec![Vec3::ZERO; n];
+    let mut has_shadow = vec![false; n];
+    let mut occluded = vec![false; n];
+    let mut depth = 0u32;
+    let mut peak_stage_bytes = 0usize;
+    while !active.is_empty() {
+        let d = stats.depth(depth);
+        // order + traverse
+        let stage_bytes = trace_stage(
+            settings,
+            bounds,
+            &rays,
+            &active,
+            &mut hits,
+            &mut d.closest,
+            |c, out| backend.trace_closest(&rays, &c.order, &c.clusters, out),
+        );
+        peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
+
+        // shade: every live path, in parallel, each touching only its own entries
+        let t = Instant::now();
+        states
+            .par_iter_mut()
+            .zip(rays.par_iter_mut())
+            .zip(alive.par_iter_mut())
+            .zip(hits.par_iter())
+            .zip(
+                shadow_rays
+                    .par_iter_mut()
+                    .zip(shadow_value.par_iter_mut())
+                    .zip(has_shadow.par_iter_mut()),
+            )
+            .for_each(|((((state, ray), alive), hit), ((sray, svalue), shas))| {
+                *shas = false;
+                if !*alive {
+                    return;
+                }
+                let result = ctx.shade(state, ray, hit);
+                if let Some((r, v)) = result.shadow {
+                    (*sray, *svalue, *shas) = (r, v, true);
+                }
+                match result.next {
+                    Some(next) => *ray = next,
+                    None => *alive = false,
+                }
+            });
+        d.shade_s += t.elapsed().as_secs_f64();
+
+        // shadow: order, trace, resolve
+        let shadow_ids: Vec<u32> = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
+        if !shadow_ids.is_empty() {
+            let stage_bytes = trace_stage(
+                settings,
+                bounds,
+                &shadow_rays,
+                &shadow_ids,
+                &mut occluded,
+                &mut d.shadow,
+                |c, out| backend.trace_occluded(&shadow_rays, &c.order, &c.clusters, out),
+            );
+            peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
+            for &id in &shadow_ids {
+                if !occluded[id as usize] {
+                    states[id as usize].radiance += shadow_value[id as usize];
+                }
+            }
+        }
+
+        // end: the paths that continue form the next depth
+        active.retain(|&id| alive[id as usize]);
+        depth += 1;
+    }
+    let pass_bytes = states.capacity() * size_of::<PathState>()
+        + rays.capacity() * size_of::<Ray>()
+        + hits.capacity() * size_of::<Hit>()
+        + shadow_rays.capacity() * size_of::<Ray>()
+        + shadow_value.capacity() * size_of::<Vec3>()
+        + alive.capacity()
+        + has_shadow.capacity()
+        + occluded.capacity()
+        + n * 4
+        + peak_stage_bytes;
+    let per_path = pass_bytes as f64 / n.max(1) as f64;
+    stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
+    states
+        .iter()
+        .map(|s| (s.pixel, s.radiance, s.alpha))
+        .collect()
+}
