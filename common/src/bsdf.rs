@@ -2,8 +2,9 @@
 //!
 //! `f = (1 − m)(1 − F_d(n·v)) c/π + F(v·h) D(h) G₂(v, l) / (4 |n·v| |n·l|)`
 //!
-//! with `F` Schlick's Fresnel of `F₀ = lerp(0.04, c, m)`, `F_d` that of the dielectric
-//! `F₀ = 0.04`, `D` the GGX (Trowbridge-Reitz) distribution of `α = roughness²` (at least
+//! with `F` Schlick's Fresnel of `F₀ = lerp(0.04·s, c, m)` and `F₉₀ = lerp(s, 1, m)`, `F_d`
+//! that of the dielectric (`F₀ = 0.04·s`, `F₉₀ = s`), `s` the specular factor of
+//! `KHR_materials_specular` (1 by default), `D` the GGX (Trowbridge-Reitz) distribution of `α = roughness²` (at least
 //! [`MIN_ALPHA`]) and `G₂` Smith's height-correlated masking-shadowing. This is the
 //! specification's `mix(dielectric_brdf, metal_brdf, metallic)` written as one sum, with one
 //! change: the diffuse layer is weighted by `1 − F_d(n·v)` instead of the specification's
@@ -24,8 +25,12 @@ use crate::sampling::{cosine_hemisphere, cosine_hemisphere_pdf};
 pub struct Bsdf {
     diffuse: Vec3,
     f0: Vec3,
+    f90: f32,
+    dielectric_f0: f32,
+    dielectric_f90: f32,
     alpha: f32,
     has_diffuse: bool,
+    has_specular: bool,
 }
 
 /// A sampled direction with its BSDF value and pdf.
@@ -39,9 +44,9 @@ pub struct BsdfSample {
     pub pdf: f32,
 }
 
-fn schlick(f0: Vec3, cos: f32) -> Vec3 {
+fn schlick(f0: Vec3, f90: f32, cos: f32) -> Vec3 {
     let k = (1.0 - cos).clamp(0.0, 1.0).powi(5);
-    f0 + (Vec3::ONE - f0) * k
+    f0 + (Vec3::splat(f90) - f0) * k
 }
 
 fn luminance(c: Vec3) -> f32 {
@@ -53,11 +58,18 @@ impl Bsdf {
     pub fn new(surface: &SurfacePoint) -> Bsdf {
         let m = surface.metallic;
         let c = surface.base_color;
+        let s = surface.specular;
+        let f0 = Vec3::splat(0.04 * s).lerp(c, m);
+        let f90 = s + (1.0 - s) * m;
         Bsdf {
             diffuse: c * (1.0 - m),
-            f0: Vec3::splat(0.04).lerp(c, m),
+            f0,
+            f90,
+            dielectric_f0: 0.04 * s,
+            dielectric_f90: s,
             alpha: (surface.roughness * surface.roughness).max(MIN_ALPHA),
             has_diffuse: m < 1.0 && c.max_element() > 0.0,
+            has_specular: f90 > 0.0,
         }
     }
 
@@ -88,9 +100,16 @@ impl Bsdf {
         if !self.has_diffuse {
             return 1.0;
         }
-        let s = luminance(schlick(self.f0, wo.z));
-        let d = luminance(self.diffuse) * (1.0 - luminance(schlick(Vec3::splat(0.04), wo.z)));
+        if !self.has_specular {
+            return 0.0;
+        }
+        let s = luminance(schlick(self.f0, self.f90, wo.z));
+        let d = luminance(self.diffuse) * (1.0 - self.dielectric_fresnel(wo.z));
         (s / (s + d)).clamp(0.05, 0.95)
+    }
+
+    fn dielectric_fresnel(&self, cos: f32) -> f32 {
+        schlick(Vec3::splat(self.dielectric_f0), self.dielectric_f90, cos).x
     }
 
     /// The BSDF value for outgoing `wo` and incident `wi` (both local; zero below the surface).
@@ -103,10 +122,14 @@ impl Bsdf {
             return Vec3::ZERO;
         }
         let vh = wo.dot(h).max(0.0);
-        let spec = schlick(self.f0, vh)
-            * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))));
+        let spec = if self.has_specular {
+            schlick(self.f0, self.f90, vh)
+                * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))))
+        } else {
+            Vec3::ZERO
+        };
         let diff = if self.has_diffuse {
-            self.diffuse * ((1.0 - schlick(Vec3::splat(0.04), wo.z).x) / PI)
+            self.diffuse * ((1.0 - self.dielectric_fresnel(wo.z)) / PI)
         } else {
             Vec3::ZERO
         };
@@ -189,6 +212,7 @@ mod tests {
             metallic,
             roughness,
             emission: Vec3::ZERO,
+            specular: 1.0,
         }
     }
 
@@ -330,6 +354,25 @@ mod tests {
                     "metallic {metallic} roughness {roughness} theta {theta_deg}: p-value {p}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn specular_factor_zero_is_exactly_lambertian() {
+        let mut s = surface(0.6, 0.0, 0.3);
+        s.specular = 0.0;
+        let bsdf = Bsdf::new(&s);
+        for i in 0..100 {
+            let [a, b, c] = r2(i);
+            let wo = spherical_direction(0.05 + 0.9 * a, 6.0 * b);
+            let wi = spherical_direction(0.05 + 0.9 * c, 1.0);
+            assert!(
+                (bsdf.eval(wo, wi) - Vec3::splat(0.6 / PI))
+                    .abs()
+                    .max_element()
+                    < 1e-6
+            );
+            assert!((bsdf.pdf(wo, wi) - wi.z / PI).abs() < 1e-6);
         }
     }
 

@@ -15,17 +15,27 @@ pub struct CameraDesc {
 }
 
 impl CameraDesc {
-    /// A camera on the +Z side of the bounds, looking at their centre, fitting their bounding
-    /// sphere in a 40° vertical field of view.
+    /// A camera looking at the centre of the bounds from above, in front and to the right
+    /// (direction (1, 0.6, 1.4) from the centre), fitting their bounding sphere in a 40°
+    /// vertical field of view; oblique, so that a plane along any axis is seen face-on
+    /// enough.
     pub fn framing(lo: Vec3, hi: Vec3) -> CameraDesc {
         let center = (lo + hi) * 0.5;
         let radius = ((hi - lo).length() * 0.5).max(1e-3);
         let yfov = 40f32.to_radians();
         let distance = radius / (yfov * 0.5).sin();
-        let eye = center + Vec3::new(0.0, 0.0, distance);
-        // The camera looks down its -Z axis: from +Z straight at the centre.
+        let back = Vec3::new(1.0, 0.6, 1.4).normalize();
+        let eye = center + back * distance;
+        let right = Vec3::Y.cross(back).normalize();
+        let up = back.cross(right);
+        // Columns: the camera's +X, +Y and +Z (it looks down −Z), then its position.
         CameraDesc {
-            world: Mat4::from_translation(eye),
+            world: Mat4::from_cols(
+                right.extend(0.0),
+                up.extend(0.0),
+                back.extend(0.0),
+                eye.extend(1.0),
+            ),
             yfov,
         }
     }

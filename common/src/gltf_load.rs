@@ -53,13 +53,20 @@ pub fn load(path: &Path) -> Result<Loaded> {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
-    let gltf = gltf::Gltf::from_slice(&bytes).map_err(gltf_err)?;
+    let gltf = match gltf::Gltf::from_slice(&bytes) {
+        Err(gltf::Error::Validation(errors)) if only_quantization_unsupported(&errors) => {
+            // KHR_mesh_quantization is not known to the gltf crate: accept it and dequantize
+            // attributes ourselves (see `read_attribute`).
+            gltf::Gltf::from_slice_without_validation(&bytes).map_err(gltf_err)?
+        }
+        other => other.map_err(gltf_err)?,
+    };
     let base = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let buffers =
-        gltf::import_buffers(&gltf.document, Some(base), gltf.blob.clone()).map_err(gltf_err)?;
+    let buffers = gltf::import_buffers(&gltf.document, Some(base), gltf.blob.clone())
+        .map_err(|e| buffer_error(path, base, &gltf.document, e))?;
     let images = gltf::import_images(&gltf.document, Some(base), &buffers).map_err(gltf_err)?;
     let mut loader = Loader {
         path,
@@ -72,7 +79,9 @@ pub fn load(path: &Path) -> Result<Loaded> {
     };
     let document = &gltf.document;
     for ext in document.extensions_required() {
-        if !gltf::json::extensions::ENABLED_EXTENSIONS.contains(&ext) {
+        if !gltf::json::extensions::ENABLED_EXTENSIONS.contains(&ext)
+            && ext != "KHR_mesh_quantization"
+        {
             loader.warn(format!(
                 "required extension {ext} is not supported: rendered without it"
             ));
@@ -89,6 +98,66 @@ pub fn load(path: &Path) -> Result<Loaded> {
         loader.visit(&node, Mat4::IDENTITY)?;
     }
     Ok(loader.finish())
+}
+
+/// Whether the only validation errors are "KHR_mesh_quantization is unsupported".
+fn only_quantization_unsupported(
+    errors: &[(gltf::json::Path, gltf::json::validation::Error)],
+) -> bool {
+    !errors.is_empty()
+        && errors.iter().all(|(path, e)| {
+            path.as_str().starts_with("extensionsRequired")
+                && matches!(e, gltf::json::validation::Error::Unsupported)
+        })
+}
+
+/// An error for buffers that could not be loaded, naming each external buffer that is
+/// missing or shorter than its declared length.
+fn buffer_error(path: &Path, base: &Path, document: &gltf::Document, e: gltf::Error) -> Error {
+    let mut problems = Vec::new();
+    for buffer in document.buffers() {
+        if let gltf::buffer::Source::Uri(uri) = buffer.source()
+            && !uri.starts_with("data:")
+        {
+            let file = base.join(uri);
+            match std::fs::metadata(&file) {
+                Err(err) => problems.push(format!("buffer {} ({uri}): {err}", buffer.index())),
+                Ok(m) if (m.len() as usize) < buffer.length() => problems.push(format!(
+                    "buffer {} ({uri}): {} bytes, shorter than its byteLength {}",
+                    buffer.index(),
+                    m.len(),
+                    buffer.length()
+                )),
+                Ok(_) => {}
+            }
+        }
+    }
+    let message = if problems.is_empty() {
+        format!("cannot load buffers: {e}")
+    } else {
+        problems.join("; ")
+    };
+    Error::Gltf {
+        path: path.to_path_buf(),
+        message,
+    }
+}
+
+/// Decodes one component of an accessor (glTF's normalized-integer rules).
+fn component(data: &[u8], ty: gltf::accessor::DataType, normalized: bool) -> f32 {
+    use gltf::accessor::DataType as D;
+    match (ty, normalized) {
+        (D::F32, _) => f32::from_le_bytes([data[0], data[1], data[2], data[3]]),
+        (D::I8, true) => (f32::from(data[0] as i8) / 127.0).max(-1.0),
+        (D::U8, true) => f32::from(data[0]) / 255.0,
+        (D::I16, true) => (f32::from(i16::from_le_bytes([data[0], data[1]])) / 32767.0).max(-1.0),
+        (D::U16, true) => f32::from(u16::from_le_bytes([data[0], data[1]])) / 65535.0,
+        (D::I8, false) => f32::from(data[0] as i8),
+        (D::U8, false) => f32::from(data[0]),
+        (D::I16, false) => f32::from(i16::from_le_bytes([data[0], data[1]])),
+        (D::U16, false) => f32::from(u16::from_le_bytes([data[0], data[1]])),
+        (D::U32, _) => u32::from_le_bytes([data[0], data[1], data[2], data[3]]) as f32,
+    }
 }
 
 fn wrap(mode: gltf::texture::WrappingMode) -> Wrap {
@@ -312,6 +381,74 @@ impl Loader<'_> {
         Ok(())
     }
 
+    /// Reads a float attribute of `dims` components, whatever its component type (floats,
+    /// normalized or plain integers as `KHR_mesh_quantization` allows), sparse or not. The
+    /// accessor must have passed [`Loader::check_accessor`].
+    fn read_attribute(
+        &self,
+        what: &str,
+        accessor: &gltf::Accessor,
+        dims: usize,
+    ) -> Result<Vec<[f32; 4]>> {
+        let found = accessor.dimensions().multiplicity();
+        if found != dims {
+            return Err(self.invalid(format!(
+                "{what} (accessor {}): has {found} components, expected {dims}",
+                accessor.index()
+            )));
+        }
+        let ty = accessor.data_type();
+        let size = ty.size();
+        let normalized = accessor.normalized();
+        let view_bytes = |view: &gltf::buffer::View| {
+            let data = &self.buffers[view.buffer().index()].0;
+            &data[view.offset()..view.offset() + view.length()]
+        };
+        let element = |bytes: &[u8], at: usize| {
+            let mut v = [0f32; 4];
+            for (k, c) in v.iter_mut().enumerate().take(dims) {
+                *c = component(&bytes[at + k * size..], ty, normalized);
+            }
+            v
+        };
+        let mut out = vec![[0f32; 4]; accessor.count()];
+        if let Some(view) = accessor.view() {
+            let bytes = view_bytes(&view);
+            let stride = view.stride().unwrap_or(size * dims);
+            for (i, v) in out.iter_mut().enumerate() {
+                *v = element(bytes, accessor.offset() + i * stride);
+            }
+        }
+        if let Some(sparse) = accessor.sparse() {
+            let idx = sparse.indices();
+            let idx_bytes = view_bytes(&idx.view());
+            let isize = idx.index_type().size();
+            let vals = sparse.values();
+            let val_bytes = view_bytes(&vals.view());
+            for k in 0..sparse.count() {
+                let at = idx.offset() + k * isize;
+                let i = match isize {
+                    1 => usize::from(idx_bytes[at]),
+                    2 => usize::from(u16::from_le_bytes([idx_bytes[at], idx_bytes[at + 1]])),
+                    _ => u32::from_le_bytes([
+                        idx_bytes[at],
+                        idx_bytes[at + 1],
+                        idx_bytes[at + 2],
+                        idx_bytes[at + 3],
+                    ]) as usize,
+                };
+                let slot = out.get_mut(i).ok_or_else(|| {
+                    self.invalid(format!(
+                        "{what} (accessor {}): sparse index {i} is out of range",
+                        accessor.index()
+                    ))
+                })?;
+                *slot = element(val_bytes, vals.offset() + k * size * dims);
+            }
+        }
+        Ok(out)
+    }
+
     fn add_mesh(&mut self, mesh: &gltf::Mesh, world: Mat4) -> Result<()> {
         let normal_matrix = Mat3::from_mat4(world).inverse().transpose();
         let flip = world.determinant() < 0.0;
@@ -340,14 +477,18 @@ impl Loader<'_> {
             if let Some(indices) = primitive.indices() {
                 self.check_accessor(&format!("{label} indices"), &indices)?;
             }
-            let buffers = &self.buffers;
-            let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
-            let positions: Vec<Vec3> = reader
-                .read_positions()
-                .ok_or_else(|| {
-                    self.invalid(format!("{label}: has no readable POSITION attribute"))
-                })?
-                .map(Vec3::from)
+            let attribute = |sem: &gltf::Semantic| {
+                primitive
+                    .attributes()
+                    .find(|(k, _)| k == sem)
+                    .map(|(_, a)| a)
+            };
+            let position_accessor = attribute(&gltf::Semantic::Positions)
+                .ok_or_else(|| self.invalid(format!("{label}: has no POSITION attribute")))?;
+            let positions: Vec<Vec3> = self
+                .read_attribute(&format!("{label} POSITION"), &position_accessor, 3)?
+                .into_iter()
+                .map(|v| Vec3::new(v[0], v[1], v[2]))
                 .collect();
             if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
                 return Err(self.invalid(format!(
@@ -355,11 +496,26 @@ impl Loader<'_> {
                     positions[i]
                 )));
             }
-            let normals: Option<Vec<Vec3>> =
-                reader.read_normals().map(|n| n.map(Vec3::from).collect());
-            let uvs: Option<Vec<Vec2>> = reader
-                .read_tex_coords(0)
-                .map(|t| t.into_f32().map(Vec2::from).collect());
+            let normals: Option<Vec<Vec3>> = match attribute(&gltf::Semantic::Normals) {
+                Some(a) => Some(
+                    self.read_attribute(&format!("{label} NORMAL"), &a, 3)?
+                        .into_iter()
+                        .map(|v| Vec3::new(v[0], v[1], v[2]))
+                        .collect(),
+                ),
+                None => None,
+            };
+            let uvs: Option<Vec<Vec2>> = match attribute(&gltf::Semantic::TexCoords(0)) {
+                Some(a) => Some(
+                    self.read_attribute(&format!("{label} TEXCOORD_0"), &a, 2)?
+                        .into_iter()
+                        .map(|v| Vec2::new(v[0], v[1]))
+                        .collect(),
+                ),
+                None => None,
+            };
+            let buffers = &self.buffers;
+            let reader = primitive.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
             let vertex_count = positions.len();
             if normals.as_ref().is_some_and(|n| n.len() != vertex_count)
                 || uvs.as_ref().is_some_and(|u| u.len() != vertex_count)
@@ -546,11 +702,13 @@ impl Loader<'_> {
             emissive: Vec3::from(m.emissive_factor()) * strength,
             emissive_tex: self.texture(m.emissive_texture(), true, &name)?,
             double_sided: m.double_sided(),
+            specular: m.specular().map_or(1.0, |sp| sp.specular_factor()),
         };
         let finite = material.base_color.is_finite()
             && material.metallic.is_finite()
             && material.roughness.is_finite()
-            && material.emissive.is_finite();
+            && material.emissive.is_finite()
+            && material.specular.is_finite();
         if !finite || material.emissive.min_element() < 0.0 {
             return Err(self.invalid(format!(
                 "material {name}: a factor is not finite or is negative"

@@ -4,8 +4,9 @@
 //! Fallbacks for what glTF allows and clustrace does not render (each warned about once per
 //! material at load): alpha blending and masking render opaque, transmission and volume
 //! render as the opaque base material, normal and occlusion maps are ignored, unlit
-//! materials render as diffuse, `KHR_materials_specular` and `ior` keep the default
-//! dielectric F0 of 0.04.
+//! materials render as diffuse, `KHR_materials_ior` keeps the default dielectric F0 of 0.04;
+//! of `KHR_materials_specular` only `specularFactor` is used (0 makes a dielectric purely
+//! Lambertian, as the white-furnace tests need).
 
 use glam::{Vec2, Vec3, Vec4};
 
@@ -36,6 +37,8 @@ pub struct Material {
     pub emissive_tex: Option<TextureRef>,
     /// Whether the back face emits too.
     pub double_sided: bool,
+    /// `KHR_materials_specular` specularFactor: scales the dielectric F0 (0.04) and F90 (1).
+    pub specular: f32,
 }
 
 impl Default for Material {
@@ -51,6 +54,7 @@ impl Default for Material {
             emissive: Vec3::ZERO,
             emissive_tex: None,
             double_sided: false,
+            specular: 1.0,
         }
     }
 }
@@ -66,6 +70,8 @@ pub struct SurfacePoint {
     pub roughness: f32,
     /// Emitted radiance.
     pub emission: Vec3,
+    /// Dielectric specular factor (`KHR_materials_specular`).
+    pub specular: f32,
 }
 
 impl Material {
@@ -90,6 +96,7 @@ impl Material {
             metallic: (self.metallic * mr.z).clamp(0.0, 1.0),
             roughness: (self.roughness * mr.y).clamp(0.0, 1.0),
             emission,
+            specular: self.specular.clamp(0.0, 1.0),
         }
     }
 }

@@ -216,11 +216,18 @@ impl SceneBuilder {
                     "name": m.name,
                     "pbrMetallicRoughness": {"baseColorFactor": m.base_color.to_array(), "metallicFactor": m.metallic, "roughnessFactor": m.roughness},
                 });
-                if strength > 0.0 {
+                let mut extensions = serde_json::Map::new();
+                if strength > 1.0 {
                     j["emissiveFactor"] = json!((m.emissive / strength).to_array());
-                    if strength != 1.0 {
-                        j["extensions"] = json!({"KHR_materials_emissive_strength": {"emissiveStrength": strength}});
-                    }
+                    extensions.insert("KHR_materials_emissive_strength".into(), json!({"emissiveStrength": strength}));
+                } else if strength > 0.0 {
+                    j["emissiveFactor"] = json!(m.emissive.to_array());
+                }
+                if m.specular != 1.0 {
+                    extensions.insert("KHR_materials_specular".into(), json!({"specularFactor": m.specular}));
+                }
+                if !extensions.is_empty() {
+                    j["extensions"] = serde_json::Value::Object(extensions);
                 }
                 j
             })
@@ -234,10 +241,17 @@ impl SceneBuilder {
                 json!({"type": "perspective", "perspective": {"yfov": c.yfov, "znear": 0.01}}),
             );
         }
-        let uses_strength = self
+        let mut used = Vec::new();
+        if self
             .materials
             .iter()
-            .any(|m| m.emissive.max_element() > 1.0);
+            .any(|m| m.emissive.max_element() > 1.0)
+        {
+            used.push("KHR_materials_emissive_strength");
+        }
+        if self.materials.iter().any(|m| m.specular != 1.0) {
+            used.push("KHR_materials_specular");
+        }
         let mut doc = json!({
             "asset": {"version": "2.0", "generator": "clustrace procedural"},
             "scene": 0,
@@ -252,8 +266,8 @@ impl SceneBuilder {
         if !cameras.is_empty() {
             doc["cameras"] = json!(cameras);
         }
-        if uses_strength {
-            doc["extensionsUsed"] = json!(["KHR_materials_emissive_strength"]);
+        if !used.is_empty() {
+            doc["extensionsUsed"] = json!(used);
         }
         let mut text = serde_json::to_string_pretty(&doc).expect("a JSON value always serializes");
         text.push('\n');
@@ -321,8 +335,10 @@ pub fn cornell_box() -> SceneBuilder {
 /// `albedo` and emit `emission`; every pixel's expected radiance is `emission / (1 − albedo)`.
 pub fn furnace(albedo: f32, emission: f32) -> SceneBuilder {
     let mut b = SceneBuilder::default();
+    // specularFactor 0: a purely Lambertian glTF material, so the albedo is exactly `albedo`.
     let m = b.material(Material {
         emissive: Vec3::splat(emission),
+        specular: 0.0,
         ..diffuse("furnace", Vec3::splat(albedo))
     });
     let mut mesh = Mesh::new(m);

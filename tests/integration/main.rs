@@ -1,1 +1,7 @@
+//! Workspace integration tests, one binary: modules by subject.
 
+mod bad_input;
+mod bundled_scene;
+mod furnace;
+mod identity;
+mod shared_scenes;

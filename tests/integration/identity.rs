@@ -1,0 +1,124 @@
+//! Invariant 1: the same bits however computed — classic = wavefront = clustered, and one
+//! thread = two threads, and any pass size.
+
+use std::path::Path;
+
+use clustrace_common::gltf_load;
+use clustrace_common::procedural;
+use clustrace_coordinator::cluster::ClusterParams;
+use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
+use clustrace_tests::{render_film, shared_scenes};
+
+fn bits(film: &clustrace_common::film::Film) -> Vec<u32> {
+    film.pixels()
+        .iter()
+        .flat_map(|p| p.map(f32::to_bits))
+        .collect()
+}
+
+fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
+    let reference = render_film(
+        prepared,
+        &RenderSettings {
+            mode: Mode::Classic,
+            ..base.clone()
+        },
+        1,
+    );
+    let reference_bits = bits(&reference.0);
+    assert!(
+        reference.0.pixels().iter().any(|p| p[0] > 0.0),
+        "the reference image is black: the test would prove nothing"
+    );
+    let variants = [
+        (Mode::Classic, 2, base.max_paths_in_flight, base.cluster),
+        (Mode::Wavefront, 1, base.max_paths_in_flight, base.cluster),
+        (Mode::Wavefront, 2, 1000, base.cluster),
+        (Mode::Clustered, 1, base.max_paths_in_flight, base.cluster),
+        (Mode::Clustered, 2, base.max_paths_in_flight, base.cluster),
+        (
+            Mode::Clustered,
+            2,
+            777,
+            ClusterParams {
+                dir_bins: 4,
+                origin_level: 1,
+                min_size: 1,
+                max_size: 8,
+            },
+        ),
+    ];
+    for (mode, threads, paths, cluster) in variants {
+        let s = RenderSettings {
+            mode,
+            max_paths_in_flight: paths,
+            cluster,
+            ..base.clone()
+        };
+        let (film, stats) = render_film(prepared, &s, threads);
+        assert_eq!(
+            bits(&film),
+            reference_bits,
+            "{mode:?} with {threads} threads, {paths} paths per pass differs from classic"
+        );
+        assert!(stats.totals.rays > 0);
+        if mode == Mode::Clustered {
+            let d1 = &stats.depths[1];
+            assert!(d1.closest.clusters > 0, "clustered mode traced no clusters");
+            assert_eq!(
+                d1.shadow.rays > 0,
+                d1.shadow.clusters > 0,
+                "shadow rays without clusters"
+            );
+        }
+    }
+}
+
+#[test]
+fn cornell_box_is_bit_identical_across_modes_threads_and_passes() {
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    let settings = RenderSettings {
+        width: 48,
+        height: 48,
+        spp: 4,
+        ..RenderSettings::default()
+    };
+    assert_all_identical(&prepared, &settings);
+}
+
+#[test]
+fn bundled_gltf_cornell_box_is_bit_identical_across_modes() {
+    let path = clustrace_tests::repo_root().join("scenes/cornell-box.gltf");
+    let prepared = Prepared::new(gltf_load::load(&path).expect("load").scene);
+    let settings = RenderSettings {
+        width: 32,
+        height: 32,
+        spp: 2,
+        ..RenderSettings::default()
+    };
+    assert_all_identical(&prepared, &settings);
+}
+
+#[test]
+fn textured_model_is_bit_identical_across_modes() {
+    let Some(dir) = shared_scenes() else { return };
+    for model in [
+        "BoxTextured/glTF-Binary/BoxTextured.glb",
+        "CesiumMilkTruck/glTF/CesiumMilkTruck.gltf",
+    ] {
+        let loaded = gltf_load::load(Path::new(&dir.join(model))).expect("load");
+        assert!(
+            !loaded.scene.textures.is_empty(),
+            "{model} should be textured"
+        );
+        let prepared = Prepared::new(loaded.scene);
+        let settings = RenderSettings {
+            width: 32,
+            height: 32,
+            spp: 2,
+            background: glam::Vec3::splat(1.0),
+            ..RenderSettings::default()
+        };
+        assert_all_identical(&prepared, &settings);
+    }
+}
