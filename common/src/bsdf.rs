@@ -167,7 +167,7 @@ impl Bsdf {
             cosine_hemisphere(u)
         };
         let pdf = self.pdf(wo, wi);
-        if !(pdf > 0.0) || !pdf.is_finite() {
+        if !pdf.is_finite() || pdf <= 0.0 {
             return None;
         }
         Some(BsdfSample {

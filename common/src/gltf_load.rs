@@ -265,7 +265,7 @@ impl Loader<'_> {
             match camera.projection() {
                 gltf::camera::Projection::Perspective(p) => {
                     let yfov = p.yfov();
-                    if !(yfov > 0.0 && yfov < std::f32::consts::PI) {
+                    if yfov.is_nan() || yfov <= 0.0 || yfov >= std::f32::consts::PI {
                         return Err(self.invalid(format!(
                             "camera {}: yfov {yfov} is not in (0, π)",
                             camera.index()

@@ -91,7 +91,7 @@ impl ShearedRay {
         let cz = self.sz * c[kz];
         let inv_det = 1.0 / det;
         let t = (u * az + v * bz + w * cz) * inv_det;
-        if !(t > 0.0 && t <= t_max) {
+        if t.is_nan() || t <= 0.0 || t > t_max {
             return None;
         }
         Some((t, v * inv_det, w * inv_det))

@@ -21,5 +21,6 @@ pub mod sampling;
 pub mod scene;
 pub mod texture;
 pub mod trace;
+pub mod wire;
 
 pub use error::{Error, Result};

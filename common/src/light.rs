@@ -65,7 +65,7 @@ impl LightSet {
             let area = triangle_area(tri[0], tri[1], tri[2]);
             let sides = if material.double_sided { 2.0 } else { 1.0 };
             let power = f64::from(PI * area * luminance(material.emissive) * sides);
-            if !(power > 0.0) || !power.is_finite() {
+            if !power.is_finite() || power <= 0.0 {
                 continue;
             }
             light_of_prim[i] = lights.len() as u32;
@@ -145,7 +145,7 @@ impl LightSet {
                 let hp = scene.hit_point(prim, b1, b2);
                 let to = hp.p - p;
                 let dist2 = to.length_squared();
-                if !(dist2 > 0.0) {
+                if dist2.is_nan() || dist2 <= 0.0 {
                     return None;
                 }
                 let wi = to / dist2.sqrt();

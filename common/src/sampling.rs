@@ -96,7 +96,7 @@ impl AliasTable {
     /// A table for `weights` (non-negative, finite); `None` if they sum to zero.
     pub fn new(weights: &[f64]) -> Option<AliasTable> {
         let total: f64 = weights.iter().sum();
-        if !(total > 0.0) || !total.is_finite() {
+        if !total.is_finite() || total <= 0.0 {
             return None;
         }
         let n = weights.len();

@@ -5,13 +5,12 @@
 use std::ops::Range;
 use std::time::Instant;
 
-use glam::Vec3;
 use rayon::prelude::*;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 
 use super::path::ShadingContext;
-use super::path_pixel_sample;
+use super::{PathSample, path_pixel_sample};
 use crate::stats::RenderStats;
 
 /// Per-depth counters of one thread: (closest, shadow) per depth.
@@ -25,10 +24,10 @@ pub fn render_pass(
     range: Range<u64>,
     pixels: u64,
     stats: &mut RenderStats,
-) -> Vec<(u32, Vec3, f32)> {
+) -> Vec<PathSample> {
     let start = Instant::now();
     let ids: Vec<u64> = range.collect();
-    let (samples, counters): (Vec<Vec<(u32, Vec3, f32)>>, Vec<DepthCounters>) = ids
+    let (samples, counters): (Vec<Vec<PathSample>>, Vec<DepthCounters>) = ids
         .par_chunks(1024)
         .map(|chunk| {
             let mut counters: DepthCounters = Vec::new();
@@ -52,7 +51,7 @@ pub fn render_pass(
     // depth 0, the other stage times stay zero.
     stats.depth(0).closest.traverse_s += start.elapsed().as_secs_f64();
     // In flight per path: its id and its (pixel, radiance, alpha) result.
-    let per_path = (size_of::<u64>() + size_of::<(u32, Vec3, f32)>()) as f64;
+    let per_path = (size_of::<u64>() + size_of::<PathSample>()) as f64;
     stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
     samples.into_iter().flatten().collect()
 }
@@ -63,7 +62,7 @@ fn trace_path(
     p: u64,
     pixels: u64,
     counters: &mut DepthCounters,
-) -> (u32, Vec3, f32) {
+) -> PathSample {
     let (pixel, sample) = path_pixel_sample(p, pixels);
     let (mut state, mut ray) = ctx.camera_path(pixel, sample);
     loop {

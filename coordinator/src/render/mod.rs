@@ -260,6 +260,9 @@ pub fn render(
     Ok(RenderOutput { film, stats })
 }
 
+/// A finished path: its pixel, its radiance and its alpha (1 if the camera ray hit).
+pub type PathSample = (u32, Vec3, f32);
+
 /// The pixel and sample of path `p` for an image of `pixels` pixels.
 pub(crate) fn path_pixel_sample(p: u64, pixels: u64) -> (u32, u32) {
     ((p % pixels) as u32, (p / pixels) as u32)

@@ -160,7 +160,7 @@ impl ShadingContext<'_> {
         state.bsdf_pdf = s.pdf;
         state.depth = depth + 1;
         let max = state.throughput.max_element();
-        if !(max > 0.0) || !state.throughput.is_finite() {
+        if max.is_nan() || max <= 0.0 || !state.throughput.is_finite() {
             return result;
         }
         if state.depth >= self.rr_depth && max < 1.0 {

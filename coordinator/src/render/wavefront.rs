@@ -23,7 +23,7 @@ use clustrace_common::ray::{Hit, Ray};
 use clustrace_common::trace::TraceBackend;
 
 use super::path::{PathState, ShadingContext};
-use super::{Mode, RenderSettings, path_pixel_sample};
+use super::{Mode, PathSample, RenderSettings, path_pixel_sample};
 use crate::cluster::{self, Clustering};
 use crate::stats::{RayStats, RenderStats};
 
@@ -79,7 +79,7 @@ pub fn render_pass(
     range: Range<u64>,
     pixels: u64,
     stats: &mut RenderStats,
-) -> Vec<(u32, Vec3, f32)> {
+) -> Vec<PathSample> {
     let bounds = ctx.scene.bounds();
     let n = (range.end - range.start) as usize;
 
