@@ -4,4 +4,5 @@ mod bad_input;
 mod bundled_scene;
 mod furnace;
 mod identity;
+mod lights;
 mod shared_scenes;
