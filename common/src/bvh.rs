@@ -48,6 +48,42 @@ pub struct Bvh {
     prim_ids: Vec<u32>,
 }
 
+/// The traversal stack: (node, entry distance) pairs, on the machine stack up to 64 deep,
+/// spilling to the heap only for deeper trees.
+struct NodeStack {
+    small: [(u32, f32); 64],
+    len: usize,
+    spill: Vec<(u32, f32)>,
+}
+
+impl NodeStack {
+    fn new() -> Self {
+        NodeStack { small: [(0, 0.0); 64], len: 0, spill: Vec::new() }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, node: u32, near: f32) {
+        if self.len < self.small.len() {
+            self.small[self.len] = (node, near);
+            self.len += 1;
+        } else {
+            self.spill.push((node, near));
+        }
+    }
+
+    #[inline(always)]
+    fn pop(&mut self) -> Option<(u32, f32)> {
+        if let Some(e) = self.spill.pop() {
+            return Some(e);
+        }
+        if self.len == 0 {
+            return None;
+        }
+        self.len -= 1;
+        Some(self.small[self.len])
+    }
+}
+
 /// A ray with the quantities the node test needs, computed once.
 struct PreparedRay {
     origin: Vec3,
@@ -170,7 +206,7 @@ impl Bvh {
         if pr.enter(root, best.t).is_none() {
             return;
         }
-        let mut stack: Vec<u32> = Vec::with_capacity(64);
+        let mut stack = NodeStack::new();
         let mut current = 0u32;
         loop {
             let node = &self.nodes[current as usize];
@@ -197,8 +233,8 @@ impl Bvh {
                 let tr = pr.enter(&self.nodes[right as usize], best.t);
                 match (tl, tr) {
                     (Some(a), Some(b)) => {
-                        let (near, far) = if b < a { (right, left) } else { (left, right) };
-                        stack.push(far);
+                        let (near, far, far_t) = if b < a { (right, left, a) } else { (left, right, b) };
+                        stack.push(far, far_t);
                         current = near;
                         continue;
                     }
@@ -213,9 +249,16 @@ impl Bvh {
                     (None, None) => {}
                 }
             }
-            match stack.pop() {
-                Some(next) => current = next,
-                None => return,
+            // Pop the next subtree that can still hold a hit no farther than the best one.
+            loop {
+                match stack.pop() {
+                    Some((next, near)) if near <= best.t => {
+                        current = next;
+                        break;
+                    }
+                    Some(_) => {}
+                    None => return,
+                }
             }
         }
     }
