@@ -58,7 +58,11 @@ struct NodeStack {
 
 impl NodeStack {
     fn new() -> Self {
-        NodeStack { small: [(0, 0.0); 64], len: 0, spill: Vec::new() }
+        NodeStack {
+            small: [(0, 0.0); 64],
+            len: 0,
+            spill: Vec::new(),
+        }
     }
 
     #[inline(always)]
@@ -233,7 +237,11 @@ impl Bvh {
                 let tr = pr.enter(&self.nodes[right as usize], best.t);
                 match (tl, tr) {
                     (Some(a), Some(b)) => {
-                        let (near, far, far_t) = if b < a { (right, left, a) } else { (left, right, b) };
+                        let (near, far, far_t) = if b < a {
+                            (right, left, a)
+                        } else {
+                            (left, right, b)
+                        };
                         stack.push(far, far_t);
                         current = near;
                         continue;

@@ -5,8 +5,12 @@
 //! end-to-end rays/s (clustering and shading counted). It checks that the three images are
 //! bit-identical. Results go to `<out>/bench.json` and `<out>/bench.md`.
 //!
+//! Also, per scene, the same depth-1 rays through three BVH layouts ([`layouts`]).
+//!
 //! Scenes: the Cornell box and the Cornell box filled with spheres at about 10 k, 1 M and
 //! 5 M triangles (`--quick`: 10 k and 100 k, smaller images), generated here.
+
+mod layouts;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -69,6 +73,8 @@ pub struct SceneResult {
     pub identical_images: bool,
     /// Per mode.
     pub modes: Vec<ModeResult>,
+    /// BVH layouts compared on the same rays.
+    pub layouts: layouts::LayoutResult,
 }
 
 /// The whole run.
@@ -167,6 +173,7 @@ fn bench_scene(name: &str, scene: Scene, settings: &RenderSettings) -> Result<Sc
         bvh_build_s: prepared.bvh_build_s,
         identical_images,
         modes,
+        layouts: layouts::compare(&prepared),
     })
 }
 
@@ -190,6 +197,20 @@ fn markdown(report: &BenchReport) -> String {
                 s.identical_images
             ));
         }
+    }
+    md.push_str("\nBVH layouts, same depth-1 rays, one thread, our watertight triangle test in each:\n\n| scene | rays | ours BVH2 Mrays/s | obvhs BVH2 Mrays/s | obvhs CWBVH Mrays/s | CWBVH build s | t differs (ours vs CWBVH) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    for s in &report.scenes {
+        let l = &s.layouts;
+        md.push_str(&format!(
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {} |\n",
+            s.scene,
+            l.rays,
+            l.ours_bvh2_mrays_per_s,
+            l.obvhs_bvh2_mrays_per_s,
+            l.obvhs_cwbvh_mrays_per_s,
+            l.cwbvh_build_s,
+            l.cwbvh_disagreements
+        ));
     }
     md.push_str("\nPer depth (closest-hit rays; clustered mode unless noted):\n\n| scene | depth | rays | nodes/ray (wavefront) | nodes/ray (clustered) | tris/ray | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {

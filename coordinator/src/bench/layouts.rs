@@ -1,0 +1,146 @@
+//! BVH layouts compared on the same rays: our BVH2 traversal (the one every backend uses),
+//! obvhs' own BVH2 traversal and obvhs' CWBVH (8-wide compressed nodes, SIMD node tests),
+//! each calling our watertight triangle test, one thread, the same depth-1 rays.
+
+use std::time::Instant;
+
+use obvhs::ray::{Ray as ObvhsRay, RayHit};
+use serde::Serialize;
+
+use clustrace_common::bvh::TraceCounters;
+use clustrace_common::camera::{Camera, CameraDesc};
+use clustrace_common::intersect::ShearedRay;
+use clustrace_common::ray::{Ray, spawn_ray};
+use clustrace_common::rng::PathKey;
+use clustrace_common::sampling::{Frame, cosine_hemisphere};
+
+use crate::render::Prepared;
+
+/// Rays per layout measurement.
+const RAYS: u32 = 200_000;
+
+/// Throughput of each layout on the same rays.
+#[derive(Debug, Serialize)]
+pub struct LayoutResult {
+    /// Rays traced per layout.
+    pub rays: usize,
+    /// Our BVH2 traversal, Mrays/s.
+    pub ours_bvh2_mrays_per_s: f64,
+    /// obvhs `Bvh2::ray_traverse`, Mrays/s.
+    pub obvhs_bvh2_mrays_per_s: f64,
+    /// obvhs `CwBvh::ray_traverse`, Mrays/s.
+    pub obvhs_cwbvh_mrays_per_s: f64,
+    /// Seconds to build the CWBVH.
+    pub cwbvh_build_s: f64,
+    /// Rays whose hit distance differs between our traversal and the CWBVH's (obvhs culls
+    /// with a strict `<` and no error margin, so grazing hits may differ).
+    pub cwbvh_disagreements: usize,
+}
+
+/// Camera rays through pseudo-random pixels, then a cosine-distributed direction from each
+/// hit: the rays of depth 1.
+fn bounce_rays(prepared: &Prepared) -> Vec<Ray> {
+    let scene = &prepared.scene;
+    let desc = scene.cameras.first().copied().unwrap_or_else(|| {
+        let (lo, hi) = scene.bounds();
+        CameraDesc::framing(lo, hi)
+    });
+    let camera = Camera::new(&desc, 256, 256);
+    let mut counters = TraceCounters::default();
+    (0..RAYS)
+        .filter_map(|i| {
+            let k = PathKey::new(99, i, 0);
+            let ray = camera.ray(k.uniform(0, 0) * 256.0, k.uniform(0, 1) * 256.0);
+            let hit = prepared.bvh.closest(&ray, &mut counters);
+            hit.is_hit().then(|| {
+                let hp = scene.hit_point(hit.prim, hit.u, hit.v);
+                let n = if hp.ng.dot(ray.dir) > 0.0 {
+                    -hp.ng
+                } else {
+                    hp.ng
+                };
+                let d = Frame::from_normal(n).to_world(cosine_hemisphere(k.uniform2(0, 2)));
+                spawn_ray(hp.p, n, d)
+            })
+        })
+        .collect()
+}
+
+fn mrays_per_s(rays: usize, start: Instant) -> f64 {
+    rays as f64 / start.elapsed().as_secs_f64().max(1e-9) / 1e6
+}
+
+/// Measures the three layouts on `prepared`'s scene.
+pub fn compare(prepared: &Prepared) -> LayoutResult {
+    let rays = bounce_rays(prepared);
+    let tris = &prepared.scene.positions;
+    let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
+        .iter()
+        .map(|t| obvhs::triangle::Triangle {
+            v0: t[0].into(),
+            v1: t[1].into(),
+            v2: t[2].into(),
+        })
+        .collect();
+    let params = obvhs::BvhBuildParams::medium_build();
+    let start = Instant::now();
+    let cwbvh =
+        obvhs::cwbvh::builder::build_cwbvh_from_tris(&obvhs_tris, params, &mut Default::default());
+    let cwbvh_build_s = start.elapsed().as_secs_f64();
+    let bvh2 =
+        obvhs::bvh2::builder::build_bvh2_from_tris(&obvhs_tris, params, &mut Default::default());
+
+    let mut counters = TraceCounters::default();
+    let start = Instant::now();
+    let ours: Vec<f32> = rays
+        .iter()
+        .map(|r| prepared.bvh.closest(r, &mut counters).t)
+        .collect();
+    let ours_bvh2 = mrays_per_s(rays.len(), start);
+
+    let intersect = |indices: &[u32], ray: &ObvhsRay, id: usize| {
+        let [p0, p1, p2] = tris[indices[id] as usize];
+        let r = Ray {
+            origin: ray.origin.into(),
+            dir: ray.direction.into(),
+            t_max: ray.tmax,
+        };
+        ShearedRay::new(&r)
+            .intersect(p0, p1, p2, ray.tmax)
+            .map_or(f32::INFINITY, |h| h.0)
+    };
+    let convert = |r: &Ray| ObvhsRay::new(r.origin.into(), r.dir.into(), 0.0, r.t_max);
+    let start = Instant::now();
+    let cw: Vec<f32> = rays
+        .iter()
+        .map(|r| {
+            let mut hit = RayHit::none();
+            cwbvh.ray_traverse(convert(r), &mut hit, |ray, id| {
+                intersect(&cwbvh.primitive_indices, ray, id)
+            });
+            hit.t
+        })
+        .collect();
+    let obvhs_cwbvh = mrays_per_s(rays.len(), start);
+    let start = Instant::now();
+    for r in &rays {
+        let mut hit = RayHit::none();
+        bvh2.ray_traverse(convert(r), &mut hit, |ray, id| {
+            intersect(&bvh2.primitive_indices, ray, id)
+        });
+        std::hint::black_box(hit.t);
+    }
+    let obvhs_bvh2 = mrays_per_s(rays.len(), start);
+    LayoutResult {
+        rays: rays.len(),
+        ours_bvh2_mrays_per_s: ours_bvh2,
+        obvhs_bvh2_mrays_per_s: obvhs_bvh2,
+        obvhs_cwbvh_mrays_per_s: obvhs_cwbvh,
+        cwbvh_build_s,
+        cwbvh_disagreements: ours
+            .iter()
+            .zip(&cw)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count(),
+    }
+}
