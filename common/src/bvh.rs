@@ -260,7 +260,9 @@ impl Bvh {
             // Pop the next subtree that can still hold a hit no farther than the best one.
             loop {
                 match stack.pop() {
-                    Some((next, near)) if near <= best.t => {
+                    // The same error margin as the node test: a near distance computed a few
+                    // ulps too far must not cull a hit at the best distance.
+                    Some((next, near)) if near <= best.t * (1.0 + 2.0 * GAMMA3) => {
                         current = next;
                         break;
                     }
@@ -269,5 +271,117 @@ impl Bvh {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::procedural::cornell_spheres;
+    use crate::rng::PathKey;
+
+    /// The closest hit by testing every triangle, with the same tie rule.
+    fn brute_force(tris: &[[Vec3; 3]], ray: &Ray) -> Hit {
+        let sheared = ShearedRay::new(ray);
+        let mut best = Hit {
+            t: ray.t_max,
+            ..Hit::MISS
+        };
+        for (i, [a, b, c]) in tris.iter().enumerate() {
+            if let Some((t, u, v)) = sheared.intersect(*a, *b, *c, best.t)
+                && (t < best.t || (i as u32) < best.prim)
+            {
+                best = Hit {
+                    t,
+                    prim: i as u32,
+                    u,
+                    v,
+                };
+            }
+        }
+        if best.prim == NO_HIT { Hit::MISS } else { best }
+    }
+
+    #[test]
+    fn traversal_finds_exactly_the_brute_force_hit_including_edges_and_vertices() {
+        let scene = cornell_spheres(3000).to_scene();
+        let bvh = Bvh::build(&scene.positions);
+        let mut counters = TraceCounters::default();
+        let n = 20_000u32;
+        for i in 0..n {
+            let k = PathKey::new(4, i, 0);
+            let origin = Vec3::new(
+                k.uniform(0, 0) * 1.8 - 0.9,
+                k.uniform(0, 1) * 1.8 + 0.1,
+                k.uniform(0, 2) * 1.8 - 0.9,
+            );
+            // A third of the rays aim exactly at a vertex, a third at an edge midpoint.
+            let tri = scene.positions[(k.uniform(0, 3) * scene.triangle_count() as f32) as usize];
+            let target = match i % 3 {
+                0 => tri[0],
+                1 => (tri[0] + tri[1]) * 0.5,
+                _ => Vec3::new(k.uniform(0, 4), k.uniform(0, 5), k.uniform(0, 6)) * 2.0 - Vec3::ONE,
+            };
+            let dir = (target - origin).normalize();
+            if !dir.is_finite() {
+                continue;
+            }
+            let t_max = if i % 5 == 0 {
+                (target - origin).length()
+            } else {
+                f32::INFINITY
+            };
+            let ray = Ray { origin, dir, t_max };
+            let expected = brute_force(&scene.positions, &ray);
+            assert_eq!(bvh.closest(&ray, &mut counters), expected, "ray {i}");
+            assert_eq!(
+                bvh.occluded(&ray, &mut counters),
+                expected.is_hit(),
+                "ray {i}"
+            );
+        }
+        assert!(counters.node_tests > 0 && counters.tri_tests > 0);
+    }
+
+    #[test]
+    fn ties_go_to_the_smallest_primitive_id() {
+        let t = [
+            Vec3::new(-1.0, -1.0, 0.0),
+            Vec3::new(1.0, -1.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+        ];
+        let other = [
+            Vec3::new(5.0, 5.0, 5.0),
+            Vec3::new(6.0, 5.0, 5.0),
+            Vec3::new(5.0, 6.0, 5.0),
+        ];
+        // The same triangle three times, in different places of the input.
+        for tris in [
+            vec![other, t, t, t],
+            vec![t, other, t, t],
+            vec![t, t, other, t],
+        ] {
+            let first = tris.iter().position(|x| *x == t).expect("present") as u32;
+            let bvh = Bvh::build(&tris);
+            let ray = Ray {
+                origin: Vec3::new(0.0, 0.0, 2.0),
+                dir: -Vec3::Z,
+                t_max: f32::INFINITY,
+            };
+            let hit = bvh.closest(&ray, &mut TraceCounters::default());
+            assert_eq!((hit.t, hit.prim), (2.0, first));
+        }
+    }
+
+    #[test]
+    fn empty_scene_misses() {
+        let bvh = Bvh::build(&[]);
+        let ray = Ray {
+            origin: Vec3::ZERO,
+            dir: Vec3::X,
+            t_max: f32::INFINITY,
+        };
+        assert_eq!(bvh.closest(&ray, &mut TraceCounters::default()), Hit::MISS);
+        assert!(!bvh.occluded(&ray, &mut TraceCounters::default()));
     }
 }

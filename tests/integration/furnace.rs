@@ -59,3 +59,47 @@ fn furnace_direct_lighting_counts_bounces_like_pbrt() {
         );
     }
 }
+
+/// A white GGX metal sphere under a uniform sky of radiance 1: reflection can only lose
+/// energy, so the mean may not exceed 1 (beyond noise), at any roughness. The lower bounds
+/// are the single-scattering albedos: about 1 for a mirror, and at α = 1 the closed form
+/// 1 − ln 2 ≈ 0.31 at normal incidence, rising toward grazing.
+#[test]
+fn ggx_under_uniform_light_never_gains_energy() {
+    use clustrace_common::material::Material;
+    use clustrace_common::procedural::{Mesh, SceneBuilder};
+    for (roughness, lowest) in [(0.0f32, 0.97), (0.3, 0.85), (1.0, 0.3)] {
+        let mut b = SceneBuilder::default();
+        b.materials.push(Material {
+            base_color: glam::Vec4::ONE,
+            metallic: 1.0,
+            roughness,
+            ..Material::default()
+        });
+        let mut mesh = Mesh::default();
+        mesh.sphere(glam::Vec3::ZERO, 1.0, 48, 96);
+        b.meshes.push(mesh);
+        let prepared = Prepared::new(b.to_scene());
+        let settings = RenderSettings {
+            width: 24,
+            height: 24,
+            spp: 64,
+            background: glam::Vec3::ONE,
+            ..RenderSettings::default()
+        };
+        let (film, _) = render_film(&prepared, &settings, 2);
+        let pixels = film.pixels();
+        let hit: Vec<f32> = pixels
+            .iter()
+            .filter(|p| p[3] == 1.0)
+            .map(|p| p[1])
+            .collect();
+        assert!(hit.len() > 100, "the sphere is not in view");
+        let mean = hit.iter().map(|&v| f64::from(v)).sum::<f64>() / hit.len() as f64;
+        assert!(mean <= 1.0 + 1e-3, "roughness {roughness}: mean {mean}");
+        assert!(
+            mean > lowest,
+            "roughness {roughness}: mean {mean} is darker than the single-scattering albedo"
+        );
+    }
+}
