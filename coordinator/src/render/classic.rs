@@ -9,20 +9,19 @@ use rayon::prelude::*;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 
+use super::PathSample;
 use super::path::ShadingContext;
-use super::{PathSample, path_pixel_sample};
 use crate::stats::RenderStats;
 
 /// Per-depth counters of one thread: (closest, shadow) per depth.
 type DepthCounters = Vec<(TraceCounters, TraceCounters)>;
 
-/// Renders paths `range` of an image of `pixels` pixels; returns (pixel, radiance, alpha)
+/// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
 /// in path order.
 pub fn render_pass(
     ctx: &ShadingContext,
     bvh: &Bvh,
     range: Range<u64>,
-    pixels: u64,
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
     let start = Instant::now();
@@ -33,7 +32,7 @@ pub fn render_pass(
             let mut counters: DepthCounters = Vec::new();
             let out = chunk
                 .iter()
-                .map(|&p| trace_path(ctx, bvh, p, pixels, &mut counters))
+                .map(|&p| trace_path(ctx, bvh, p, &mut counters))
                 .collect();
             (out, counters)
         })
@@ -56,15 +55,8 @@ pub fn render_pass(
     samples.into_iter().flatten().collect()
 }
 
-fn trace_path(
-    ctx: &ShadingContext,
-    bvh: &Bvh,
-    p: u64,
-    pixels: u64,
-    counters: &mut DepthCounters,
-) -> PathSample {
-    let (pixel, sample) = path_pixel_sample(p, pixels);
-    let (mut state, mut ray) = ctx.camera_path(pixel, sample);
+fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, counters: &mut DepthCounters) -> PathSample {
+    let (mut state, mut ray) = ctx.numbered_path(p);
     loop {
         let depth = state.depth as usize;
         if counters.len() <= depth {

@@ -3,10 +3,10 @@
 //! rays, trace them, shade them) and `clustered` (wavefront with each depth's rays, and
 //! shadow rays, grouped into clusters by direction and origin before tracing).
 //!
-//! Paths are numbered `p = sample · pixels + pixel` and processed in passes of at most
-//! `max_paths_in_flight` consecutive paths; the film receives each pass's samples in path
-//! order, so every pixel sums its samples in increasing sample order whatever the mode, the
-//! thread count or the pass size.
+//! Paths are numbered `p = sample · pixels + k`, `k` the pixel's rank in tile order
+//! ([`tile_order`]), and processed in passes of at most `max_paths_in_flight` consecutive
+//! paths; the film receives each pass's samples in path order, so every pixel sums its
+//! samples in increasing sample order whatever the mode, the thread count or the pass size.
 
 pub mod classic;
 pub mod path;
@@ -214,7 +214,9 @@ pub fn render(
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<RenderOutput, SettingsError> {
     settings.validate(&prepared.scene)?;
+    let pixel_order = tile_order(settings.width, settings.height);
     let ctx = ShadingContext {
+        pixel_order: &pixel_order,
         scene: &prepared.scene,
         lights: &prepared.lights,
         camera: settings.camera(&prepared.scene),
@@ -238,9 +240,9 @@ pub fn render(
         let count = (total - first).min(settings.max_paths_in_flight as u64);
         let range = first..first + count;
         let samples = match settings.mode {
-            Mode::Classic => classic::render_pass(&ctx, &prepared.bvh, range, pixels, &mut stats),
+            Mode::Classic => classic::render_pass(&ctx, &prepared.bvh, range, &mut stats),
             Mode::Wavefront | Mode::Clustered => {
-                wavefront::render_pass(&ctx, settings, backend, range, pixels, &mut stats)
+                wavefront::render_pass(&ctx, settings, backend, range, &mut stats)
             }
         };
         for (pixel, radiance, alpha) in samples {
@@ -263,7 +265,36 @@ pub fn render(
 /// A finished path: its pixel, its radiance and its alpha (1 if the camera ray hit).
 pub type PathSample = (u32, Vec3, f32);
 
-/// The pixel and sample of path `p` for an image of `pixels` pixels.
-pub(crate) fn path_pixel_sample(p: u64, pixels: u64) -> (u32, u32) {
-    ((p % pixels) as u32, (p / pixels) as u32)
+/// Pixels in the order camera rays are generated: 8×8 tiles row by row, pixels inside a
+/// tile row by row, so consecutive camera rays are neighbours (coherent at depth 0). Only the
+/// order of work changes; each sample still lands on its own pixel.
+pub fn tile_order(width: u32, height: u32) -> Vec<u32> {
+    const TILE: u32 = 8;
+    let mut order = Vec::with_capacity(width as usize * height as usize);
+    for ty in (0..height).step_by(TILE as usize) {
+        for tx in (0..width).step_by(TILE as usize) {
+            for y in ty..(ty + TILE).min(height) {
+                for x in tx..(tx + TILE).min(width) {
+                    order.push(y * width + x);
+                }
+            }
+        }
+    }
+    order
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_order_is_a_permutation_of_the_pixels() {
+        for (w, h) in [(1, 1), (8, 8), (13, 5), (64, 17)] {
+            let mut o = tile_order(w, h);
+            assert_eq!(o.len(), (w * h) as usize);
+            o.sort_unstable();
+            assert!(o.iter().enumerate().all(|(i, &p)| i as u32 == p), "{w}x{h}");
+        }
+        assert_eq!(&tile_order(16, 2)[..10], &[0, 1, 2, 3, 4, 5, 6, 7, 16, 17]);
+    }
 }

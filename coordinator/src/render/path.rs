@@ -48,6 +48,8 @@ pub struct ShadeResult {
 
 /// Everything shading reads; shared by all paths of a render.
 pub struct ShadingContext<'a> {
+    /// Pixels in camera-ray order ([`super::tile_order`]).
+    pub pixel_order: &'a [u32],
     /// The scene.
     pub scene: &'a Scene,
     /// Its lights.
@@ -67,6 +69,13 @@ pub struct ShadingContext<'a> {
 }
 
 impl ShadingContext<'_> {
+    /// The path numbered `p` (sample `p / pixels` of the pixel of rank `p % pixels` in tile
+    /// order) and its camera ray.
+    pub fn numbered_path(&self, p: u64) -> (PathState, Ray) {
+        let pixels = self.pixel_order.len() as u64;
+        self.camera_path(self.pixel_order[(p % pixels) as usize], (p / pixels) as u32)
+    }
+
     /// The path of sample `sample` of pixel `pixel` and its camera ray (depth 0).
     pub fn camera_path(&self, pixel: u32, sample: u32) -> (PathState, Ray) {
         let key = PathKey::new(self.seed, pixel, sample);

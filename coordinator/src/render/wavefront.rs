@@ -23,7 +23,7 @@ use clustrace_common::ray::{Hit, Ray};
 use clustrace_common::trace::TraceBackend;
 
 use super::path::{PathState, ShadingContext};
-use super::{Mode, PathSample, RenderSettings, path_pixel_sample};
+use super::{Mode, PathSample, RenderSettings};
 use crate::cluster::{self, Clustering};
 use crate::stats::{RayStats, RenderStats};
 
@@ -70,14 +70,13 @@ fn trace_stage<T: Copy + Send + Default>(
         + sorted.capacity() * size_of::<T>()
 }
 
-/// Renders paths `range` of an image of `pixels` pixels; returns (pixel, radiance, alpha)
+/// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
 /// in path order.
 pub fn render_pass(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
     range: Range<u64>,
-    pixels: u64,
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
     let bounds = ctx.scene.bounds();
@@ -85,13 +84,8 @@ pub fn render_pass(
 
     // generate
     let t = Instant::now();
-    let (mut states, mut rays): (Vec<PathState>, Vec<Ray>) = range
-        .into_par_iter()
-        .map(|p| {
-            let (pixel, sample) = path_pixel_sample(p, pixels);
-            ctx.camera_path(pixel, sample)
-        })
-        .unzip();
+    let (mut states, mut rays): (Vec<PathState>, Vec<Ray>) =
+        range.into_par_iter().map(|p| ctx.numbered_path(p)).unzip();
     stats.depth(0).generate_s += t.elapsed().as_secs_f64();
 
     let mut active: Vec<u32> = (0..n as u32).collect();
