@@ -43,6 +43,9 @@ pub struct BenchArgs {
     /// Samples per pixel (default 4, quick 2).
     #[arg(long)]
     pub spp: Option<u32>,
+    /// Renders per mode; the one with the median time is reported (default 3, quick 1).
+    #[arg(long)]
+    pub repeat: Option<usize>,
 }
 
 /// One mode on one scene.
@@ -122,7 +125,12 @@ pub fn utc_date() -> String {
     format!("{y:04}-{m:02}-{d:02}")
 }
 
-fn bench_scene(name: &str, scene: Scene, settings: &RenderSettings) -> Result<SceneResult> {
+fn bench_scene(
+    name: &str,
+    scene: Scene,
+    settings: &RenderSettings,
+    repeat: usize,
+) -> Result<SceneResult> {
     let triangles = scene.triangle_count();
     eprintln!("bench: {name}: {triangles} triangles, building the BVH");
     let prepared = Prepared::new(scene);
@@ -134,13 +142,21 @@ fn bench_scene(name: &str, scene: Scene, settings: &RenderSettings) -> Result<Sc
             mode,
             ..settings.clone()
         };
-        let t = Instant::now();
-        let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
-        eprintln!(
-            "bench: {name}: {} in {:.2} s",
-            mode.name(),
-            t.elapsed().as_secs_f64()
-        );
+        // Repeat, keep the run of median render time: the machine is shared and noisy.
+        let mut runs = Vec::new();
+        for _ in 0..repeat.max(1) {
+            let t = Instant::now();
+            let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
+            eprintln!(
+                "bench: {name}: {} in {:.2} s",
+                mode.name(),
+                t.elapsed().as_secs_f64()
+            );
+            runs.push(out);
+        }
+        runs.sort_by(|a, b| a.stats.totals.render_s.total_cmp(&b.stats.totals.render_s));
+        let out = runs.swap_remove(runs.len() / 2);
+        images.extend(runs.iter().map(|r| r.film.pixels()));
         let stats = out.stats;
         let (rays, traverse_s, cluster_s) =
             stats
@@ -242,6 +258,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let pool = crate::cli::thread_pool(args.threads)?;
     let size = args.size.unwrap_or(if args.quick { 96 } else { 192 });
     let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
+    let repeat = args.repeat.unwrap_or(if args.quick { 1 } else { 3 });
     let settings = RenderSettings {
         width: size,
         height: size,
@@ -267,7 +284,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut results = Vec::new();
     for (name, make) in &scenes {
         let scene = make();
-        let r = pool.install(|| bench_scene(name, scene, &settings))?;
+        let r = pool.install(|| bench_scene(name, scene, &settings, repeat))?;
         results.push(r);
     }
     let report = BenchReport {
@@ -275,7 +292,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         date: utc_date(),
         settings: format!(
-            "{size}x{size}, {spp} spp, max depth {}, {} threads",
+            "{size}x{size}, {spp} spp, max depth {}, {} threads, median of {repeat} renders per mode",
             settings.max_depth,
             pool.current_num_threads()
         ),
