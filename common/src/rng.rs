@@ -98,7 +98,8 @@ mod tests {
     /// pixels must be independent (63 degrees of freedom: 99.9 % quantile 103.4).
     #[test]
     fn neighbouring_keys_and_dimensions_are_independent() {
-        let pairs: [(&str, fn(u32) -> (f32, f32)); 4] = [
+        type Pair = fn(u32) -> (f32, f32);
+        let pairs: [(&str, Pair); 4] = [
             ("dimension", |i| {
                 (
                     PathKey::new(3, i, 0).uniform(1, 3),

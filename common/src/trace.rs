@@ -6,7 +6,7 @@
 //! remote farm backend; [`trace_cluster_closest`] and [`trace_cluster_occluded`] are the
 //! per-cluster routines that every implementation runs, so results are the same bits.
 
-use crate::bvh::{Bvh, TraceCounters};
+use crate::bvh::{Bvh, StreamScratch, TraceCounters};
 use crate::ray::{Hit, Ray};
 
 /// A cluster: a range of the order array, traced together as one task.
@@ -23,9 +23,11 @@ pub trait TraceBackend: Send + Sync {
     /// A short name for statistics.
     fn name(&self) -> String;
 
-    /// Closest hits of `rays[order[k]]`, written to `out[k]`, traced cluster by cluster.
+    /// Closest hits of `rays[order[k]]`, written to `out[k]`, traced cluster by cluster
+    /// with `traversal`.
     fn trace_closest(
         &self,
+        traversal: Traversal,
         rays: &[Ray],
         order: &[u32],
         clusters: &[Cluster],
@@ -35,6 +37,7 @@ pub trait TraceBackend: Send + Sync {
     /// Occlusion of `rays[order[k]]` (true if anything blocks it), written to `out[k]`.
     fn trace_occluded(
         &self,
+        traversal: Traversal,
         rays: &[Ray],
         order: &[u32],
         clusters: &[Cluster],
@@ -42,28 +45,58 @@ pub trait TraceBackend: Send + Sync {
     ) -> TraceCounters;
 }
 
+/// How the rays of one cluster are traversed; both give the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Traversal {
+    /// Each ray from the root on its own.
+    PerRay,
+    /// The cluster's rays as one stream: each node fetched once per cluster.
+    Stream,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<StreamScratch> = std::cell::RefCell::new(StreamScratch::default());
+}
+
 /// Traces the rays `ids` of one cluster for their closest hits into `out` (same length).
 pub fn trace_cluster_closest(
     bvh: &Bvh,
+    traversal: Traversal,
     rays: &[Ray],
     ids: &[u32],
     out: &mut [Hit],
     counters: &mut TraceCounters,
 ) {
-    for (&id, hit) in ids.iter().zip(out.iter_mut()) {
-        *hit = bvh.closest(&rays[id as usize], counters);
+    match traversal {
+        Traversal::PerRay => {
+            for (&id, hit) in ids.iter().zip(out.iter_mut()) {
+                *hit = bvh.closest(&rays[id as usize], counters);
+            }
+        }
+        Traversal::Stream => {
+            SCRATCH.with_borrow_mut(|s| bvh.closest_stream(rays, ids, out, counters, s))
+        }
     }
 }
 
 /// Traces the rays `ids` of one cluster for occlusion into `out` (same length).
 pub fn trace_cluster_occluded(
     bvh: &Bvh,
+    traversal: Traversal,
     rays: &[Ray],
     ids: &[u32],
     out: &mut [bool],
     counters: &mut TraceCounters,
 ) {
-    for (&id, blocked) in ids.iter().zip(out.iter_mut()) {
-        *blocked = bvh.occluded(&rays[id as usize], counters);
+    match traversal {
+        Traversal::PerRay => {
+            for (&id, blocked) in ids.iter().zip(out.iter_mut()) {
+                *blocked = bvh.occluded(&rays[id as usize], counters);
+            }
+        }
+        Traversal::Stream => {
+            SCRATCH.with_borrow_mut(|s| bvh.occluded_stream(rays, ids, out, counters, s))
+        }
     }
 }

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::{Hit, Ray};
+use clustrace_common::trace::Traversal;
 use clustrace_common::trace::{
     Cluster, TraceBackend, trace_cluster_closest, trace_cluster_occluded,
 };
@@ -69,25 +70,27 @@ impl TraceBackend for LocalBackend {
 
     fn trace_closest(
         &self,
+        traversal: Traversal,
         rays: &[Ray],
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [Hit],
     ) -> TraceCounters {
         run(order, clusters, out, |ids, slot, c| {
-            trace_cluster_closest(&self.bvh, rays, ids, slot, c)
+            trace_cluster_closest(&self.bvh, traversal, rays, ids, slot, c)
         })
     }
 
     fn trace_occluded(
         &self,
+        traversal: Traversal,
         rays: &[Ray],
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [bool],
     ) -> TraceCounters {
         run(order, clusters, out, |ids, slot, c| {
-            trace_cluster_occluded(&self.bvh, rays, ids, slot, c)
+            trace_cluster_occluded(&self.bvh, traversal, rays, ids, slot, c)
         })
     }
 }

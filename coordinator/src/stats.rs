@@ -41,6 +41,9 @@ pub struct RayStats {
     pub node_tests: u64,
     /// Ray/triangle tests.
     pub tri_tests: u64,
+    /// BVH nodes fetched (one per node test per ray in per-ray traversal, one per node per
+    /// cluster in stream traversal).
+    pub node_fetches: u64,
     /// Seconds computing keys, sorting and cutting clusters.
     pub cluster_s: f64,
     /// Seconds tracing.
@@ -53,6 +56,7 @@ impl RayStats {
         self.rays += counters.rays;
         self.node_tests += counters.node_tests;
         self.tri_tests += counters.tri_tests;
+        self.node_fetches += counters.node_fetches;
         self.clusters += clusters.len() as u64;
         self.cluster_sizes.add(clusters);
     }
@@ -71,6 +75,8 @@ pub struct DepthStats {
     pub node_tests_per_ray: f64,
     /// Triangle tests per closest-hit ray.
     pub tri_tests_per_ray: f64,
+    /// Node fetches per closest-hit ray.
+    pub node_fetches_per_ray: f64,
     /// Seconds generating this depth's rays (camera rays at depth 0; at deeper depths,
     /// sampling happens in the previous depth's shade stage and is counted there).
     pub generate_s: f64,
@@ -166,6 +172,7 @@ impl RenderStats {
             let rays = d.closest.rays.max(1) as f64;
             d.node_tests_per_ray = d.closest.node_tests as f64 / rays;
             d.tri_tests_per_ray = d.closest.tri_tests as f64 / rays;
+            d.node_fetches_per_ray = d.closest.node_fetches as f64 / rays;
             t.rays += d.closest.rays;
             t.shadow_rays += d.shadow.rays;
             t.node_tests += d.closest.node_tests + d.shadow.node_tests;

@@ -5,7 +5,7 @@
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::Hit;
-use clustrace_common::trace::{trace_cluster_closest, trace_cluster_occluded};
+use clustrace_common::trace::{Traversal, trace_cluster_closest, trace_cluster_occluded};
 use clustrace_common::wire::{self, WireError};
 
 /// What a task asks for each ray.
@@ -29,12 +29,26 @@ pub fn trace_packed(
     let bytes = match kind {
         RayKind::Closest => {
             let mut hits = vec![Hit::MISS; rays.len()];
-            trace_cluster_closest(bvh, &rays, &ids, &mut hits, &mut counters);
+            trace_cluster_closest(
+                bvh,
+                Traversal::Stream,
+                &rays,
+                &ids,
+                &mut hits,
+                &mut counters,
+            );
             wire::encode_hits(&hits)
         }
         RayKind::Occlusion => {
             let mut blocked = vec![false; rays.len()];
-            trace_cluster_occluded(bvh, &rays, &ids, &mut blocked, &mut counters);
+            trace_cluster_occluded(
+                bvh,
+                Traversal::Stream,
+                &rays,
+                &ids,
+                &mut blocked,
+                &mut counters,
+            );
             blocked.into_iter().map(u8::from).collect()
         }
     };

@@ -228,7 +228,7 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
-    md.push_str("\nPer depth (closest-hit rays; clustered mode unless noted):\n\n| scene | depth | rays | nodes/ray (wavefront) | nodes/ray (clustered) | tris/ray | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    md.push_str("\nPer depth (closest-hit rays; clustered mode unless noted):\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray clustered | node fetches/ray clustered | tris/ray clustered | trace Mrays/s wavefront | trace Mrays/s clustered | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
         let wf = s.modes.iter().find(|m| m.mode == "wavefront");
         let cl = s.modes.iter().find(|m| m.mode == "clustered");
@@ -236,13 +236,16 @@ fn markdown(report: &BenchReport) -> String {
             for (w, c) in wf.stats.depths.iter().zip(&cl.stats.depths) {
                 let mean = c.closest.rays as f64 / c.closest.clusters.max(1) as f64;
                 md.push_str(&format!(
-                    "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:?} |\n",
+                    "| {} | {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {:.1} | {:?} |\n",
                     s.scene,
                     c.depth,
                     c.closest.rays,
                     w.node_tests_per_ray,
                     c.node_tests_per_ray,
+                    c.node_fetches_per_ray,
                     c.tri_tests_per_ray,
+                    w.closest.rays as f64 / w.closest.traverse_s.max(1e-9) / 1e6,
+                    c.closest.rays as f64 / c.closest.traverse_s.max(1e-9) / 1e6,
                     c.closest.clusters,
                     mean,
                     c.closest.cluster_sizes.counts

@@ -20,7 +20,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use clustrace_common::ray::{Hit, Ray};
-use clustrace_common::trace::TraceBackend;
+use clustrace_common::trace::{TraceBackend, Traversal};
 
 use super::path::{PathState, ShadingContext};
 use super::{Mode, PathSample, RenderSettings};
@@ -80,6 +80,11 @@ pub fn render_pass(
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
     let bounds = ctx.scene.bounds();
+    // Clusters are traced as ray streams; unclustered chunks ray by ray.
+    let traversal = match settings.mode {
+        Mode::Clustered => Traversal::Stream,
+        _ => Traversal::PerRay,
+    };
     let n = (range.end - range.start) as usize;
 
     // generate
@@ -114,7 +119,7 @@ pub fn render_pass(
             &active,
             &mut hits,
             &mut d.closest,
-            |c, out| backend.trace_closest(&rays, &c.order, &c.clusters, out),
+            |c, out| backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out),
         );
         peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
 
@@ -157,7 +162,9 @@ pub fn render_pass(
                 &shadow_ids,
                 &mut occluded,
                 &mut d.shadow,
-                |c, out| backend.trace_occluded(&shadow_rays, &c.order, &c.clusters, out),
+                |c, out| {
+                    backend.trace_occluded(traversal, &shadow_rays, &c.order, &c.clusters, out)
+                },
             );
             peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
             for &id in &shadow_ids {

@@ -13,6 +13,10 @@ use std::time::Duration;
 use glam::{Vec3, Vec3A};
 use obvhs::{BvhBuildParams, bvh2::node::Bvh2Node, triangle::Triangle};
 
+mod stream;
+
+pub use stream::StreamScratch;
+
 use crate::intersect::ShearedRay;
 use crate::ray::{Hit, NO_HIT, Ray};
 
@@ -25,6 +29,9 @@ pub struct TraceCounters {
     pub node_tests: u64,
     /// Ray/triangle tests.
     pub tri_tests: u64,
+    /// BVH nodes fetched from memory: one per node test in per-ray traversal, one per node
+    /// and cluster in stream traversal (where one fetch serves all the cluster's rays).
+    pub node_fetches: u64,
 }
 
 impl TraceCounters {
@@ -33,6 +40,7 @@ impl TraceCounters {
         self.rays += other.rays;
         self.node_tests += other.node_tests;
         self.tri_tests += other.tri_tests;
+        self.node_fetches += other.node_fetches;
     }
 }
 
@@ -207,6 +215,7 @@ impl Bvh {
         };
         let pr = PreparedRay::new(ray);
         counters.node_tests += 1;
+        counters.node_fetches += 1;
         if pr.enter(root, best.t).is_none() {
             return;
         }
@@ -233,6 +242,7 @@ impl Bvh {
                 let left = node.first_index;
                 let right = left + 1;
                 counters.node_tests += 2;
+                counters.node_fetches += 2;
                 let tl = pr.enter(&self.nodes[left as usize], best.t);
                 let tr = pr.enter(&self.nodes[right as usize], best.t);
                 match (tl, tr) {

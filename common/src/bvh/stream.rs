@@ -1,0 +1,229 @@
+//! Ray-stream traversal of one cluster (Wald et al. 2007, Tsakok 2009): the cluster's rays
+//! descend the BVH together; at each node the rays still alive in the parent are tested
+//! against the node's box and only the survivors go on, so each node is fetched at most once
+//! per cluster however many of its rays visit it. Every ray keeps its own best hit and is
+//! tested with the same conservative node test and watertight triangle test as per-ray
+//! traversal, so the closest hit is exactly the per-ray one (tie rule included); only the
+//! order of visits changes, which the exactness of the tests makes irrelevant.
+//!
+//! Children are visited nearer-first along the cluster's mean direction. Active-ray lists
+//! live in one arena: a stack entry names its parent's list, and popping an entry truncates
+//! the arena to that list's end (everything beyond belongs to finished subtrees).
+
+use glam::Vec3;
+
+use super::{Bvh, PreparedRay, TraceCounters};
+use crate::ray::{Hit, NO_HIT, Ray};
+
+/// Buffers reused from cluster to cluster (one per thread).
+#[derive(Default)]
+pub struct StreamScratch {
+    prepared: Vec<PreparedRay>,
+    best: Vec<Hit>,
+    done: Vec<bool>,
+    arena: Vec<u32>,
+    stack: Vec<(u32, u32, u32)>,
+}
+
+impl Bvh {
+    /// Closest hits of the rays `ids` (indices into `rays`), traced as one stream; `out[k]`
+    /// receives the hit of `rays[ids[k]]`.
+    pub fn closest_stream(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        out: &mut [Hit],
+        counters: &mut TraceCounters,
+        scratch: &mut StreamScratch,
+    ) {
+        self.stream(rays, ids, counters, scratch, false);
+        for (o, b) in out.iter_mut().zip(&scratch.best) {
+            *o = if b.prim == NO_HIT { Hit::MISS } else { *b };
+        }
+    }
+
+    /// Occlusion of the rays `ids`, traced as one stream; a ray leaves the stream at its
+    /// first hit.
+    pub fn occluded_stream(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        out: &mut [bool],
+        counters: &mut TraceCounters,
+        scratch: &mut StreamScratch,
+    ) {
+        self.stream(rays, ids, counters, scratch, true);
+        for (o, b) in out.iter_mut().zip(&scratch.best) {
+            *o = b.prim != NO_HIT;
+        }
+    }
+
+    fn stream(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        counters: &mut TraceCounters,
+        s: &mut StreamScratch,
+        any_hit: bool,
+    ) {
+        let n = ids.len();
+        counters.rays += n as u64;
+        s.prepared.clear();
+        s.best.clear();
+        s.done.clear();
+        s.arena.clear();
+        s.stack.clear();
+        let mut mean = Vec3::ZERO;
+        for &id in ids {
+            let r = &rays[id as usize];
+            s.prepared.push(PreparedRay::new(r));
+            s.best.push(Hit {
+                t: r.t_max,
+                ..Hit::MISS
+            });
+            s.done.push(false);
+            mean += r.dir;
+        }
+        if self.nodes.is_empty() || n == 0 {
+            return;
+        }
+        s.arena.extend(0..n as u32);
+        // (node, parent list start, parent list length)
+        s.stack.push((0, 0, n as u32));
+        while let Some((node_index, start, len)) = s.stack.pop() {
+            let (start, len) = (start as usize, len as usize);
+            s.arena.truncate(start + len);
+            let node = &self.nodes[node_index as usize];
+            counters.node_fetches += 1;
+            // Filter the parent's rays through this node's box.
+            let list_start = s.arena.len();
+            for k in start..start + len {
+                let i = s.arena[k] as usize;
+                if s.done[i] {
+                    continue;
+                }
+                counters.node_tests += 1;
+                if s.prepared[i].enter(node, s.best[i].t).is_some() {
+                    s.arena.push(i as u32);
+                }
+            }
+            let list_len = s.arena.len() - list_start;
+            if list_len == 0 {
+                continue;
+            }
+            if node.prim_count > 0 {
+                let first = node.first_index as usize;
+                for k in list_start..list_start + list_len {
+                    let i = s.arena[k] as usize;
+                    let best = &mut s.best[i];
+                    for j in first..first + node.prim_count as usize {
+                        counters.tri_tests += 1;
+                        let [p0, p1, p2] = self.tris[j];
+                        if let Some((t, u, v)) = s.prepared[i].sheared.intersect(p0, p1, p2, best.t)
+                        {
+                            let prim = self.prim_ids[j];
+                            if t < best.t || prim < best.prim {
+                                *best = Hit { t, prim, u, v };
+                                if any_hit {
+                                    s.done[i] = true;
+                                    break;
+                                }
+                            }
+                        }
+                    }
+                }
+            } else {
+                let left = node.first_index;
+                let right = left + 1;
+                let centre = |i: u32| {
+                    let b = &self.nodes[i as usize].aabb;
+                    (Vec3::from(b.min) + Vec3::from(b.max)).dot(mean)
+                };
+                let (near, far) = if centre(right) < centre(left) {
+                    (right, left)
+                } else {
+                    (left, right)
+                };
+                s.stack.push((far, list_start as u32, list_len as u32));
+                s.stack.push((near, list_start as u32, list_len as u32));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::procedural::cornell_spheres;
+    use crate::rng::PathKey;
+
+    /// Rays that stress exactness: through vertices, through edge midpoints, random, some
+    /// with finite t_max, in clusters of varied coherence.
+    fn hard_rays(scene: &crate::scene::Scene, n: u32, seed: u64) -> Vec<Ray> {
+        (0..n)
+            .filter_map(|i| {
+                let k = PathKey::new(seed, i, 0);
+                // Origins in small groups so that clusters are somewhat coherent.
+                let g = PathKey::new(seed, i / 16, 1);
+                let origin = Vec3::new(
+                    g.uniform(0, 0) * 1.8 - 0.9,
+                    g.uniform(0, 1) * 1.8 + 0.1,
+                    g.uniform(0, 2) * 1.8 - 0.9,
+                ) + Vec3::new(k.uniform(0, 0), k.uniform(0, 1), k.uniform(0, 2))
+                    * 0.01;
+                let tri =
+                    scene.positions[(k.uniform(0, 3) * scene.triangle_count() as f32) as usize];
+                let target = match i % 3 {
+                    0 => tri[0],
+                    1 => (tri[1] + tri[2]) * 0.5,
+                    _ => {
+                        Vec3::new(k.uniform(0, 4), k.uniform(0, 5), k.uniform(0, 6)) * 2.0
+                            - Vec3::ONE
+                    }
+                };
+                let dir = (target - origin).normalize();
+                let t_max = if i % 7 == 0 {
+                    (target - origin).length()
+                } else {
+                    f32::INFINITY
+                };
+                dir.is_finite().then_some(Ray { origin, dir, t_max })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn stream_traversal_gives_exactly_the_per_ray_hits() {
+        let scene = cornell_spheres(5000).to_scene();
+        let bvh = Bvh::build(&scene.positions);
+        let mut scratch = StreamScratch::default();
+        let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
+        for seed in 0..4u64 {
+            let rays = hard_rays(&scene, 50_000, seed);
+            for (c, chunk) in (0..rays.len() as u32)
+                .collect::<Vec<_>>()
+                .chunks(1 + 97 * seed as usize)
+                .enumerate()
+            {
+                let mut hits = vec![Hit::MISS; chunk.len()];
+                bvh.closest_stream(&rays, chunk, &mut hits, &mut streamed, &mut scratch);
+                let mut blocked = vec![false; chunk.len()];
+                bvh.occluded_stream(&rays, chunk, &mut blocked, &mut streamed, &mut scratch);
+                for (k, &id) in chunk.iter().enumerate() {
+                    let r = &rays[id as usize];
+                    let expected = bvh.closest(r, &mut per_ray);
+                    assert_eq!(hits[k], expected, "seed {seed} cluster {c} ray {id}");
+                    assert_eq!(
+                        blocked[k],
+                        bvh.occluded(r, &mut per_ray),
+                        "seed {seed} cluster {c} ray {id}"
+                    );
+                }
+            }
+        }
+        assert!(
+            streamed.node_fetches < streamed.node_tests,
+            "streams share node fetches"
+        );
+    }
+}
