@@ -46,7 +46,7 @@ pub trait TraceBackend: Send + Sync {
 }
 
 /// How the rays of one cluster are traversed; both give the same bits.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Traversal {
     /// Each ray from the root on its own.

@@ -12,6 +12,7 @@ use glam::Vec3;
 
 use clustrace_common::film;
 use clustrace_common::gltf_load;
+use clustrace_common::trace::Traversal;
 
 use crate::backend::LocalBackend;
 use crate::cluster::ClusterParams;
@@ -93,12 +94,35 @@ pub struct RenderArgs {
     /// Clustering: clusters above this size are split.
     #[arg(long, default_value_t = 4096)]
     pub cluster_max: u32,
+    /// Clustered mode: traverse each cluster ray by ray (per-ray) or as one ray stream that
+    /// fetches each BVH node once per cluster (stream). Never changes the image.
+    #[arg(long, value_parser = parse_traversal, default_value = "per-ray")]
+    #[serde(skip)]
+    pub traversal: TraversalArg,
     /// Most paths in flight per pass (bounds memory; never changes the image).
     #[arg(long, default_value_t = 1 << 20)]
     pub paths_in_flight: usize,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
+}
+
+/// A traversal kind from the command line.
+#[derive(Debug, Clone, Copy)]
+pub struct TraversalArg(pub Traversal);
+
+impl Default for TraversalArg {
+    fn default() -> Self {
+        TraversalArg(Traversal::PerRay)
+    }
+}
+
+fn parse_traversal(s: &str) -> std::result::Result<TraversalArg, String> {
+    match s {
+        "per-ray" => Ok(TraversalArg(Traversal::PerRay)),
+        "stream" => Ok(TraversalArg(Traversal::Stream)),
+        _ => Err(format!("expected per-ray or stream, got '{s}'")),
+    }
 }
 
 /// An RGB triple from the command line.
@@ -148,6 +172,7 @@ impl RenderArgs {
                 max_size: self.cluster_max,
             },
             max_paths_in_flight: self.paths_in_flight,
+            traversal: self.traversal.0,
             ..RenderSettings::default()
         }
     }

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use clustrace_common::gltf_load;
 use clustrace_common::procedural;
+use clustrace_common::trace::Traversal;
 use clustrace_coordinator::cluster::ClusterParams;
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
 use clustrace_tests::{render_film, shared_scenes};
@@ -30,36 +31,43 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         reference.0.pixels().iter().any(|p| p[0] > 0.0),
         "the reference image is black: the test would prove nothing"
     );
+    let coarse = ClusterParams {
+        dir_bins: 4,
+        origin_level: 1,
+        min_size: 1,
+        max_size: 8,
+    };
+    let big = ClusterParams {
+        dir_bins: 2,
+        origin_level: 0,
+        min_size: 256,
+        max_size: 100_000,
+    };
+    let all = base.max_paths_in_flight;
     let variants = [
-        (Mode::Classic, 2, base.max_paths_in_flight, base.cluster),
-        (Mode::Wavefront, 1, base.max_paths_in_flight, base.cluster),
-        (Mode::Wavefront, 2, 1000, base.cluster),
-        (Mode::Clustered, 1, base.max_paths_in_flight, base.cluster),
-        (Mode::Clustered, 2, base.max_paths_in_flight, base.cluster),
-        (
-            Mode::Clustered,
-            2,
-            777,
-            ClusterParams {
-                dir_bins: 4,
-                origin_level: 1,
-                min_size: 1,
-                max_size: 8,
-            },
-        ),
+        (Mode::Classic, 2, all, base.cluster, Traversal::PerRay),
+        (Mode::Wavefront, 1, all, base.cluster, Traversal::PerRay),
+        (Mode::Wavefront, 2, 1000, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 1, all, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 2, all, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 2, 777, coarse, Traversal::PerRay),
+        (Mode::Clustered, 1, all, base.cluster, Traversal::Stream),
+        (Mode::Clustered, 2, 777, coarse, Traversal::Stream),
+        (Mode::Clustered, 2, all, big, Traversal::Stream),
     ];
-    for (mode, threads, paths, cluster) in variants {
+    for (mode, threads, paths, cluster, traversal) in variants {
         let s = RenderSettings {
             mode,
             max_paths_in_flight: paths,
             cluster,
+            traversal,
             ..base.clone()
         };
         let (film, stats) = render_film(prepared, &s, threads);
         assert_eq!(
             bits(&film),
             reference_bits,
-            "{mode:?} with {threads} threads, {paths} paths per pass differs from classic"
+            "{mode:?} ({traversal:?}) with {threads} threads, {paths} paths per pass differs from classic"
         );
         assert!(stats.totals.rays > 0);
         if mode == Mode::Clustered {

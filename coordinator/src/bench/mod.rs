@@ -24,6 +24,7 @@ use clustrace_common::scene::Scene;
 use crate::backend::LocalBackend;
 use crate::render::{self, Mode, Prepared, RenderSettings};
 use crate::stats::RenderStats;
+use clustrace_common::trace::Traversal;
 
 /// Options of `clustrace bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -46,6 +47,21 @@ pub struct BenchArgs {
     /// Renders per mode; the one with the median time is reported (default 3, quick 1).
     #[arg(long)]
     pub repeat: Option<usize>,
+    /// Clustering: solid angle ε of a direction bin, in steradians.
+    #[arg(long, default_value_t = 0.05)]
+    pub cluster_eps: f32,
+    /// Clustering: origin cells per axis as a power of two.
+    #[arg(long, default_value_t = 4)]
+    pub cluster_cell: u32,
+    /// Clustering: minimum cluster size.
+    #[arg(long, default_value_t = 32)]
+    pub cluster_min: u32,
+    /// Clustering: maximum cluster size.
+    #[arg(long, default_value_t = 4096)]
+    pub cluster_max: u32,
+    /// Only the scenes whose name contains this.
+    #[arg(long)]
+    pub only: Option<String>,
 }
 
 /// One mode on one scene.
@@ -137,9 +153,16 @@ fn bench_scene(
     let backend = LocalBackend::new(prepared.bvh.clone());
     let mut modes = Vec::new();
     let mut images = Vec::new();
-    for mode in [Mode::Classic, Mode::Wavefront, Mode::Clustered] {
+    let configs = [
+        ("classic", Mode::Classic, Traversal::PerRay),
+        ("wavefront", Mode::Wavefront, Traversal::PerRay),
+        ("clustered", Mode::Clustered, Traversal::PerRay),
+        ("clustered-stream", Mode::Clustered, Traversal::Stream),
+    ];
+    for (label, mode, traversal) in configs {
         let s = RenderSettings {
             mode,
+            traversal,
             ..settings.clone()
         };
         // Repeat, keep the run of median render time: the machine is shared and noisy.
@@ -149,7 +172,7 @@ fn bench_scene(
             let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
             eprintln!(
                 "bench: {name}: {} in {:.2} s",
-                mode.name(),
+                label,
                 t.elapsed().as_secs_f64()
             );
             runs.push(out);
@@ -170,7 +193,7 @@ fn bench_scene(
                     )
                 });
         modes.push(ModeResult {
-            mode: mode.name().into(),
+            mode: label.into(),
             end_to_end_rays_per_s: stats.totals.rays_per_s,
             trace_rays_per_s: (mode != Mode::Classic).then(|| rays as f64 / traverse_s.max(1e-9)),
             cluster_s,
@@ -228,10 +251,10 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
-    md.push_str("\nPer depth (closest-hit rays; clustered mode unless noted):\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray clustered | node fetches/ray clustered | tris/ray clustered | trace Mrays/s wavefront | trace Mrays/s clustered | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
         let wf = s.modes.iter().find(|m| m.mode == "wavefront");
-        let cl = s.modes.iter().find(|m| m.mode == "clustered");
+        let cl = s.modes.iter().find(|m| m.mode == "clustered-stream");
         if let (Some(wf), Some(cl)) = (wf, cl) {
             for (w, c) in wf.stats.depths.iter().zip(&cl.stats.depths) {
                 let mean = c.closest.rays as f64 / c.closest.clusters.max(1) as f64;
@@ -267,6 +290,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         height: size,
         spp,
         max_depth: 5,
+        cluster: crate::cluster::ClusterParams {
+            dir_bins: crate::cluster::ClusterParams::dir_bins_for_solid_angle(args.cluster_eps),
+            origin_level: args.cluster_cell,
+            min_size: args.cluster_min,
+            max_size: args.cluster_max,
+        },
         ..RenderSettings::default()
     };
     let mut scenes: Vec<(String, Box<dyn Fn() -> Scene + Sync>)> = vec![(
@@ -286,6 +315,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     }
     let mut results = Vec::new();
     for (name, make) in &scenes {
+        if args
+            .only
+            .as_ref()
+            .is_some_and(|o| !name.contains(o.as_str()))
+        {
+            continue;
+        }
         let scene = make();
         let r = pool.install(|| bench_scene(name, scene, &settings, repeat))?;
         results.push(r);

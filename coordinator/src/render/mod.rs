@@ -22,7 +22,7 @@ use clustrace_common::camera::{Camera, CameraDesc};
 use clustrace_common::film::Film;
 use clustrace_common::light::LightSet;
 use clustrace_common::scene::Scene;
-use clustrace_common::trace::TraceBackend;
+use clustrace_common::trace::{TraceBackend, Traversal};
 
 use crate::cluster::ClusterParams;
 use crate::stats::RenderStats;
@@ -76,6 +76,8 @@ pub struct RenderSettings {
     pub rr_depth: u32,
     /// How rays are clustered (clustered mode).
     pub cluster: ClusterParams,
+    /// How a cluster's rays are traversed (clustered mode; wavefront is always per ray).
+    pub traversal: Traversal,
     /// Work-unit size of unclustered wavefront tracing.
     pub chunk_size: u32,
     /// Most paths in flight in one pass.
@@ -95,6 +97,7 @@ impl Default for RenderSettings {
             background: Vec3::ZERO,
             rr_depth: 3,
             cluster: ClusterParams::default(),
+            traversal: Traversal::PerRay,
             chunk_size: 256,
             max_paths_in_flight: 1 << 20,
         }

@@ -80,9 +80,9 @@ pub fn render_pass(
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
     let bounds = ctx.scene.bounds();
-    // Clusters are traced as ray streams; unclustered chunks ray by ray.
+    // Clusters are traced as the settings say; unclustered chunks always ray by ray.
     let traversal = match settings.mode {
-        Mode::Clustered => Traversal::Stream,
+        Mode::Clustered => settings.traversal,
         _ => Traversal::PerRay,
     };
     let n = (range.end - range.start) as usize;
