@@ -100,36 +100,55 @@ impl NodeStack {
 struct PreparedRay {
     origin: Vec3,
     inv_dir: Vec3,
+    /// Axes along which the direction is zero.
+    parallel: [bool; 3],
     sheared: ShearedRay,
 }
 
 impl PreparedRay {
     fn new(ray: &Ray) -> Self {
+        let d = ray.dir;
         PreparedRay {
             origin: ray.origin,
-            inv_dir: ray.dir.recip(),
+            inv_dir: d.recip(),
+            parallel: [d.x == 0.0, d.y == 0.0, d.z == 0.0],
             sheared: ShearedRay::new(ray),
         }
     }
 
     /// Near distance of the ray's entry into `node`'s box, if it enters it within `[0, t_max]`.
+    ///
+    /// An axis the ray does not move along (zero direction component) is decided exactly:
+    /// the origin's coordinate is inside the slab (closed) or the box is missed. Computing it
+    /// through `1/0 = ±∞` instead gives `0 · ∞ = NaN` for an origin on the slab's plane, and
+    /// then `±∞` or NaN interval ends that cull a box the ray runs along (pbrt-v4's test has
+    /// that hole too).
     #[inline(always)]
     fn enter(&self, node: &Bvh2Node, t_max: f32) -> Option<f32> {
         let lo = (Vec3::from(node.aabb.min) - self.origin) * self.inv_dir;
         let hi = (Vec3::from(node.aabb.max) - self.origin) * self.inv_dir;
-        // f32::min/max ignore the NaN of 0·∞ (a ray in a slab's plane): that axis does not cull.
-        let near =
-            lo.x.min(hi.x)
-                .max(lo.y.min(hi.y))
-                .max(lo.z.min(hi.z))
-                .max(0.0);
-        let far =
-            lo.x.max(hi.x)
-                .min(lo.y.max(hi.y))
-                .min(lo.z.max(hi.z))
-                .min(t_max)
-                * (1.0 + 2.0 * GAMMA3);
-        (near <= far).then_some(near)
+        let mut t0 = 0.0f32;
+        let mut t1 = t_max;
+        for axis in 0..3 {
+            if self.parallel[axis] {
+                let o = self.origin[axis];
+                if o < node.aabb.min[axis] || o > node.aabb.max[axis] {
+                    return None;
+                }
+                continue;
+            }
+            let (a, b) = (lo[axis], hi[axis]);
+            let (near, far) = if a > b { (b, a) } else { (a, b) };
+            let far = far * (1.0 + 2.0 * GAMMA3);
+            if near > t0 {
+                t0 = near;
+            }
+            if far < t1 {
+                t1 = far;
+            }
+        }
+        // The best distance itself is widened too: a hit exactly at `t_max` is kept.
+        (t0 <= t1 * (1.0 + 2.0 * GAMMA3)).then_some(t0)
     }
 }
 
@@ -380,6 +399,38 @@ mod tests {
             };
             let hit = bvh.closest(&ray, &mut TraceCounters::default());
             assert_eq!((hit.t, hit.prim), (2.0, first));
+        }
+    }
+
+    #[test]
+    fn a_ray_in_a_slab_plane_still_finds_the_edge_it_runs_into() {
+        // The ray runs in the plane x = 1, the box's max x, with dir.x = 0: 0 · ∞ on that axis.
+        let tri = [
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+        ];
+        let bvh = Bvh::build(&[tri]);
+        let expected = brute_force(
+            &[tri],
+            &Ray {
+                origin: Vec3::new(1.0, 0.5, 5.0),
+                dir: -Vec3::Z,
+                t_max: f32::INFINITY,
+            },
+        );
+        assert!(expected.is_hit(), "the watertight test counts the edge");
+        for origin in [Vec3::new(1.0, 0.5, 5.0), Vec3::new(0.5, 0.0, 5.0)] {
+            let ray = Ray {
+                origin,
+                dir: -Vec3::Z,
+                t_max: f32::INFINITY,
+            };
+            assert_eq!(
+                bvh.closest(&ray, &mut TraceCounters::default()),
+                brute_force(&[tri], &ray),
+                "origin {origin}"
+            );
         }
     }
 
