@@ -83,13 +83,13 @@ pub struct RenderArgs {
     #[serde(skip)]
     pub background: Rgb,
     /// Clustering: solid angle ε of a direction bin, in steradians.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.8)]
     pub cluster_eps: f32,
     /// Clustering: origin cells per axis as a power of two (Morton level).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 2)]
     pub cluster_cell: u32,
     /// Clustering: clusters below this size merge with their sorted neighbours.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 256)]
     pub cluster_min: u32,
     /// Clustering: clusters above this size are split.
     #[arg(long, default_value_t = 4096)]

@@ -31,10 +31,12 @@ pub struct ClusterParams {
 
 impl Default for ClusterParams {
     fn default() -> Self {
+        // ε = 0.8 sr (4×4 bins), 4³ cells, at least 256 rays: measured on 1 M depth-1 rays of
+        // the 1 M-triangle benchmark scene (BENCHMARKS.md).
         ClusterParams {
-            dir_bins: 16,
-            origin_level: 4,
-            min_size: 32,
+            dir_bins: 4,
+            origin_level: 2,
+            min_size: 256,
             max_size: 4096,
         }
     }

@@ -14,10 +14,11 @@ use clustrace_common::ray::{Ray, spawn_ray};
 use clustrace_common::rng::PathKey;
 use clustrace_common::sampling::{Frame, cosine_hemisphere};
 
-use crate::render::Prepared;
+use clustrace_common::bvh::StreamScratch;
+use clustrace_common::ray::Hit;
 
-/// Rays per layout measurement.
-const RAYS: u32 = 200_000;
+use crate::cluster::{self, ClusterParams};
+use crate::render::Prepared;
 
 /// Throughput of each layout on the same rays.
 #[derive(Debug, Serialize)]
@@ -35,11 +36,25 @@ pub struct LayoutResult {
     /// Rays whose hit distance differs between our traversal and the CWBVH's (obvhs culls
     /// with a strict `<` and no error margin, so grazing hits may differ).
     pub cwbvh_disagreements: usize,
+    /// Our BVH2, per ray, the rays in cluster order (sorting alone), Mrays/s.
+    pub sorted_per_ray_mrays_per_s: f64,
+    /// Our BVH2, ray streams of the clusters, Mrays/s.
+    pub sorted_stream_mrays_per_s: f64,
+    /// Clusters of the rays with the benchmark's clustering parameters.
+    pub clusters: usize,
+    /// Node fetches per ray of the stream traversal.
+    pub stream_node_fetches_per_ray: f64,
+    /// Node tests per ray of the stream traversal.
+    pub stream_node_tests_per_ray: f64,
+    /// Node tests per ray of per-ray traversal.
+    pub per_ray_node_tests_per_ray: f64,
+    /// Seconds to cluster the rays (keys, radix sort, cut).
+    pub cluster_s: f64,
 }
 
 /// Camera rays through pseudo-random pixels, then a cosine-distributed direction from each
 /// hit: the rays of depth 1.
-fn bounce_rays(prepared: &Prepared) -> Vec<Ray> {
+fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<Ray> {
     let scene = &prepared.scene;
     let desc = scene.cameras.first().copied().unwrap_or_else(|| {
         let (lo, hi) = scene.bounds();
@@ -47,7 +62,7 @@ fn bounce_rays(prepared: &Prepared) -> Vec<Ray> {
     });
     let camera = Camera::new(&desc, 256, 256);
     let mut counters = TraceCounters::default();
-    (0..RAYS)
+    (0..count)
         .filter_map(|i| {
             let k = PathKey::new(99, i, 0);
             let ray = camera.ray(k.uniform(0, 0) * 256.0, k.uniform(0, 1) * 256.0);
@@ -70,9 +85,10 @@ fn mrays_per_s(rays: usize, start: Instant) -> f64 {
     rays as f64 / start.elapsed().as_secs_f64().max(1e-9) / 1e6
 }
 
-/// Measures the three layouts on `prepared`'s scene.
-pub fn compare(prepared: &Prepared) -> LayoutResult {
-    let rays = bounce_rays(prepared);
+/// Measures the three layouts on `count` depth-1 rays of `prepared`'s scene, and sorting
+/// and streaming with clustering parameters `params`.
+pub fn compare(prepared: &Prepared, params: &ClusterParams, count: u32) -> LayoutResult {
+    let rays = bounce_rays(prepared, count);
     let tris = &prepared.scene.positions;
     let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
         .iter()
@@ -82,13 +98,13 @@ pub fn compare(prepared: &Prepared) -> LayoutResult {
             v2: t[2].into(),
         })
         .collect();
-    let params = obvhs::BvhBuildParams::medium_build();
+    let build = obvhs::BvhBuildParams::medium_build();
     let start = Instant::now();
     let cwbvh =
-        obvhs::cwbvh::builder::build_cwbvh_from_tris(&obvhs_tris, params, &mut Default::default());
+        obvhs::cwbvh::builder::build_cwbvh_from_tris(&obvhs_tris, build, &mut Default::default());
     let cwbvh_build_s = start.elapsed().as_secs_f64();
     let bvh2 =
-        obvhs::bvh2::builder::build_bvh2_from_tris(&obvhs_tris, params, &mut Default::default());
+        obvhs::bvh2::builder::build_bvh2_from_tris(&obvhs_tris, build, &mut Default::default());
 
     let mut counters = TraceCounters::default();
     let start = Instant::now();
@@ -131,7 +147,46 @@ pub fn compare(prepared: &Prepared) -> LayoutResult {
         std::hint::black_box(hit.t);
     }
     let obvhs_bvh2 = mrays_per_s(rays.len(), start);
+    // Sorting alone, then streams, on the same rays.
+    let ids: Vec<u32> = (0..rays.len() as u32).collect();
+    let (lo, hi) = prepared.scene.bounds();
+    let start = Instant::now();
+    let clustering = cluster::cluster(&rays, &ids, lo, hi, params);
+    let cluster_s = start.elapsed().as_secs_f64();
+    let mut sorted_counters = TraceCounters::default();
+    let start = Instant::now();
+    for &id in &clustering.order {
+        std::hint::black_box(
+            prepared
+                .bvh
+                .closest(&rays[id as usize], &mut sorted_counters),
+        );
+    }
+    let sorted_per_ray = mrays_per_s(rays.len(), start);
+    let mut stream_counters = TraceCounters::default();
+    let mut scratch = StreamScratch::default();
+    let mut hits = vec![Hit::MISS; rays.len()];
+    let start = Instant::now();
+    for c in &clustering.clusters {
+        let range = c.start as usize..(c.start + c.len) as usize;
+        prepared.bvh.closest_stream(
+            &rays,
+            &clustering.order[range.clone()],
+            &mut hits[range],
+            &mut stream_counters,
+            &mut scratch,
+        );
+    }
+    let sorted_stream = mrays_per_s(rays.len(), start);
+    let n = rays.len().max(1) as f64;
     LayoutResult {
+        sorted_per_ray_mrays_per_s: sorted_per_ray,
+        sorted_stream_mrays_per_s: sorted_stream,
+        clusters: clustering.clusters.len(),
+        stream_node_fetches_per_ray: stream_counters.node_fetches as f64 / n,
+        stream_node_tests_per_ray: stream_counters.node_tests as f64 / n,
+        per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
+        cluster_s,
         rays: rays.len(),
         ours_bvh2_mrays_per_s: ours_bvh2,
         obvhs_bvh2_mrays_per_s: obvhs_bvh2,

@@ -38,7 +38,8 @@ pub struct BenchArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Image width and height in pixels (default 192, quick 96).
+    /// Image width and height in pixels (default 512: one pass of 1 M paths at 4 spp;
+    /// quick 96).
     #[arg(long)]
     pub size: Option<u32>,
     /// Samples per pixel (default 4, quick 2).
@@ -48,13 +49,13 @@ pub struct BenchArgs {
     #[arg(long)]
     pub repeat: Option<usize>,
     /// Clustering: solid angle ε of a direction bin, in steradians.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.8)]
     pub cluster_eps: f32,
     /// Clustering: origin cells per axis as a power of two.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 2)]
     pub cluster_cell: u32,
     /// Clustering: minimum cluster size.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 256)]
     pub cluster_min: u32,
     /// Clustering: maximum cluster size.
     #[arg(long, default_value_t = 4096)]
@@ -62,6 +63,9 @@ pub struct BenchArgs {
     /// Only the scenes whose name contains this.
     #[arg(long)]
     pub only: Option<String>,
+    /// Skip the renders: only the single-thread comparisons on depth-1 rays.
+    #[arg(long)]
+    pub rays_only: bool,
 }
 
 /// One mode on one scene.
@@ -146,6 +150,8 @@ fn bench_scene(
     scene: Scene,
     settings: &RenderSettings,
     repeat: usize,
+    rays_only: bool,
+    layout_rays: u32,
 ) -> Result<SceneResult> {
     let triangles = scene.triangle_count();
     eprintln!("bench: {name}: {triangles} triangles, building the BVH");
@@ -153,13 +159,18 @@ fn bench_scene(
     let backend = LocalBackend::new(prepared.bvh.clone());
     let mut modes = Vec::new();
     let mut images = Vec::new();
-    let configs = [
+    let all_configs = [
         ("classic", Mode::Classic, Traversal::PerRay),
         ("wavefront", Mode::Wavefront, Traversal::PerRay),
         ("clustered", Mode::Clustered, Traversal::PerRay),
         ("clustered-stream", Mode::Clustered, Traversal::Stream),
     ];
-    for (label, mode, traversal) in configs {
+    let configs = if rays_only {
+        &all_configs[..0]
+    } else {
+        &all_configs[..]
+    };
+    for &(label, mode, traversal) in configs {
         let s = RenderSettings {
             mode,
             traversal,
@@ -212,7 +223,7 @@ fn bench_scene(
         bvh_build_s: prepared.bvh_build_s,
         identical_images,
         modes,
-        layouts: layouts::compare(&prepared),
+        layouts: layouts::compare(&prepared, &settings.cluster, layout_rays),
     })
 }
 
@@ -251,6 +262,23 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
+    md.push_str("\nSorting and streaming, the same depth-1 rays, one thread, our BVH2:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    for s in &report.scenes {
+        let l = &s.layouts;
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} |\n",
+            s.scene,
+            l.rays,
+            l.clusters,
+            l.cluster_s,
+            l.ours_bvh2_mrays_per_s,
+            l.sorted_per_ray_mrays_per_s,
+            l.sorted_stream_mrays_per_s,
+            l.per_ray_node_tests_per_ray,
+            l.stream_node_tests_per_ray,
+            l.stream_node_fetches_per_ray
+        ));
+    }
     md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
         let wf = s.modes.iter().find(|m| m.mode == "wavefront");
@@ -282,9 +310,10 @@ fn markdown(report: &BenchReport) -> String {
 /// Runs the benchmark.
 pub fn run(args: &BenchArgs) -> Result<()> {
     let pool = crate::cli::thread_pool(args.threads)?;
-    let size = args.size.unwrap_or(if args.quick { 96 } else { 192 });
+    let size = args.size.unwrap_or(if args.quick { 96 } else { 512 });
     let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
     let repeat = args.repeat.unwrap_or(if args.quick { 1 } else { 3 });
+    let layout_rays = if args.quick { 100_000 } else { 1_000_000 };
     let settings = RenderSettings {
         width: size,
         height: size,
@@ -323,7 +352,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             continue;
         }
         let scene = make();
-        let r = pool.install(|| bench_scene(name, scene, &settings, repeat))?;
+        let r = pool
+            .install(|| bench_scene(name, scene, &settings, repeat, args.rays_only, layout_rays))?;
         results.push(r);
     }
     let report = BenchReport {
