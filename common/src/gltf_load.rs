@@ -171,60 +171,41 @@ fn wrap(mode: gltf::texture::WrappingMode) -> Wrap {
 /// Converts decoded image data to linear RGBA floats (before any sRGB decoding).
 fn texels(image: &gltf::image::Data) -> Option<Vec<Vec4>> {
     use gltf::image::Format;
-    let p = &image.pixels;
-    let u8s = |c: usize| -> Vec<Vec4> {
-        p.chunks_exact(c)
-            .map(|t| {
-                let f = |i: usize| f32::from(t[i]) / 255.0;
-                match c {
-                    1 => Vec4::new(f(0), f(0), f(0), 1.0),
-                    2 => Vec4::new(f(0), f(0), f(0), f(1)),
-                    3 => Vec4::new(f(0), f(1), f(2), 1.0),
-                    _ => Vec4::new(f(0), f(1), f(2), f(3)),
-                }
-            })
-            .collect()
+    // (channels, bytes per channel): 1 = u8, 2 = u16 (both normalized), 4 = f32.
+    let (channels, bytes) = match image.format {
+        Format::R8 => (1, 1),
+        Format::R8G8 => (2, 1),
+        Format::R8G8B8 => (3, 1),
+        Format::R8G8B8A8 => (4, 1),
+        Format::R16 => (1, 2),
+        Format::R16G16 => (2, 2),
+        Format::R16G16B16 => (3, 2),
+        Format::R16G16B16A16 => (4, 2),
+        Format::R32G32B32FLOAT => (3, 4),
+        Format::R32G32B32A32FLOAT => (4, 4),
     };
-    let u16s = |c: usize| -> Vec<Vec4> {
-        p.chunks_exact(2 * c)
-            .map(|t| {
-                let f =
-                    |i: usize| f32::from(u16::from_le_bytes([t[2 * i], t[2 * i + 1]])) / 65535.0;
-                match c {
-                    1 => Vec4::new(f(0), f(0), f(0), 1.0),
-                    2 => Vec4::new(f(0), f(0), f(0), f(1)),
-                    3 => Vec4::new(f(0), f(1), f(2), 1.0),
-                    _ => Vec4::new(f(0), f(1), f(2), f(3)),
-                }
-            })
-            .collect()
+    let channel = |t: &[u8], i: usize| -> f32 {
+        let b = &t[i * bytes..];
+        match bytes {
+            1 => f32::from(b[0]) / 255.0,
+            2 => f32::from(u16::from_le_bytes([b[0], b[1]])) / 65535.0,
+            _ => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+        }
     };
-    let f32s = |c: usize| -> Vec<Vec4> {
-        p.chunks_exact(4 * c)
-            .map(|t| {
-                let f = |i: usize| {
-                    f32::from_le_bytes([t[4 * i], t[4 * i + 1], t[4 * i + 2], t[4 * i + 3]])
-                };
-                if c == 3 {
-                    Vec4::new(f(0), f(1), f(2), 1.0)
-                } else {
-                    Vec4::new(f(0), f(1), f(2), f(3))
-                }
-            })
-            .collect()
-    };
-    let v = match image.format {
-        Format::R8 => u8s(1),
-        Format::R8G8 => u8s(2),
-        Format::R8G8B8 => u8s(3),
-        Format::R8G8B8A8 => u8s(4),
-        Format::R16 => u16s(1),
-        Format::R16G16 => u16s(2),
-        Format::R16G16B16 => u16s(3),
-        Format::R16G16B16A16 => u16s(4),
-        Format::R32G32B32FLOAT => f32s(3),
-        Format::R32G32B32A32FLOAT => f32s(4),
-    };
+    // Grey and grey-alpha images spread over RGB, as glTF samples them.
+    let v: Vec<Vec4> = image
+        .pixels
+        .chunks_exact(channels * bytes)
+        .map(|t| {
+            let f = |i| channel(t, i);
+            match channels {
+                1 => Vec4::new(f(0), f(0), f(0), 1.0),
+                2 => Vec4::new(f(0), f(0), f(0), f(1)),
+                3 => Vec4::new(f(0), f(1), f(2), 1.0),
+                _ => Vec4::new(f(0), f(1), f(2), f(3)),
+            }
+        })
+        .collect();
     (v.len() == image.width as usize * image.height as usize && !v.is_empty()).then_some(v)
 }
 

@@ -82,6 +82,26 @@ pub struct RenderArgs {
     #[arg(long, value_parser = parse_rgb, default_value = "0,0,0")]
     #[serde(skip)]
     pub background: Rgb,
+    /// How rays are clustered.
+    #[command(flatten)]
+    #[serde(skip)]
+    pub cluster: ClusterArgs,
+    /// Clustered mode: traverse each cluster ray by ray (per-ray) or as one ray stream that
+    /// fetches each BVH node once per cluster (stream). Never changes the image.
+    #[arg(long, value_parser = parse_traversal, default_value = "per-ray")]
+    #[serde(skip)]
+    pub traversal: TraversalArg,
+    /// Most paths in flight per pass (bounds memory; never changes the image).
+    #[arg(long, default_value_t = 1 << 20)]
+    pub paths_in_flight: usize,
+    /// Log the scene's contents and the render's progress.
+    #[arg(short, long)]
+    pub verbose: bool,
+}
+
+/// The clustering options, shared by `render` and `bench`.
+#[derive(Debug, Clone, clap::Args, Default)]
+pub struct ClusterArgs {
     /// Clustering: solid angle ε of a direction bin, in steradians.
     #[arg(long, default_value_t = 0.8)]
     pub cluster_eps: f32,
@@ -94,17 +114,18 @@ pub struct RenderArgs {
     /// Clustering: clusters above this size are split.
     #[arg(long, default_value_t = 4096)]
     pub cluster_max: u32,
-    /// Clustered mode: traverse each cluster ray by ray (per-ray) or as one ray stream that
-    /// fetches each BVH node once per cluster (stream). Never changes the image.
-    #[arg(long, value_parser = parse_traversal, default_value = "per-ray")]
-    #[serde(skip)]
-    pub traversal: TraversalArg,
-    /// Most paths in flight per pass (bounds memory; never changes the image).
-    #[arg(long, default_value_t = 1 << 20)]
-    pub paths_in_flight: usize,
-    /// Log the scene's contents and the render's progress.
-    #[arg(short, long)]
-    pub verbose: bool,
+}
+
+impl ClusterArgs {
+    /// The clustering parameters these options describe.
+    pub fn params(&self) -> ClusterParams {
+        ClusterParams {
+            dir_bins: ClusterParams::dir_bins_for_solid_angle(self.cluster_eps),
+            origin_level: self.cluster_cell,
+            min_size: self.cluster_min,
+            max_size: self.cluster_max,
+        }
+    }
 }
 
 /// A traversal kind from the command line.
@@ -165,12 +186,7 @@ impl RenderArgs {
             mode: self.mode,
             camera: self.camera,
             background: self.background.0,
-            cluster: ClusterParams {
-                dir_bins: ClusterParams::dir_bins_for_solid_angle(self.cluster_eps),
-                origin_level: self.cluster_cell,
-                min_size: self.cluster_min,
-                max_size: self.cluster_max,
-            },
+            cluster: self.cluster.params(),
             max_paths_in_flight: self.paths_in_flight,
             traversal: self.traversal.0,
             ..RenderSettings::default()

@@ -12,6 +12,7 @@
 //! Clustering only reorders: every input id appears exactly once in the output order.
 
 use glam::{Vec2, Vec3};
+use rayon::prelude::*;
 
 use clustrace_common::ray::Ray;
 use clustrace_common::trace::Cluster;
@@ -142,8 +143,10 @@ pub fn cluster(
     hi: Vec3,
     params: &ClusterParams,
 ) -> Clustering {
+    // Keys in parallel (a pure map, so the result does not depend on the threads).
     let mut pairs: Vec<(u64, u32)> = ids
-        .iter()
+        .par_iter()
+        .with_min_len(4096)
         .map(|&id| (key(&rays[id as usize], lo, hi, params), id))
         .collect();
     radix_sort(&mut pairs, key_bits(params));

@@ -1,14 +1,17 @@
-//! `clustrace bench`: classic vs wavefront vs clustered on the same scenes, settings and
-//! seed (hence the same rays, by invariant 1) and the same BVH, in one run. Per scene and
-//! mode it records per-depth rays, node and triangle tests per ray, the cluster-size
+//! `clustrace bench`: classic, wavefront, clustered (per-ray traversal) and clustered
+//! (stream traversal) on the same scenes, settings and seed (hence the same rays, by
+//! invariant 1) and the same BVH, in one run. Per scene and configuration it records
+//! per-depth rays, node tests, node fetches and triangle tests per ray, the cluster-size
 //! histogram, trace-phase rays/s (tracing only) and the time of the clustering stage, and
-//! end-to-end rays/s (clustering and shading counted). It checks that the three images are
-//! bit-identical. Results go to `<out>/bench.json` and `<out>/bench.md`.
+//! end-to-end rays/s (clustering and shading counted); each configuration renders
+//! `--repeat` times and the median is kept. It checks that all images are bit-identical.
+//! Results go to `<out>/bench.json` and `<out>/bench.md`.
 //!
-//! Also, per scene, the same depth-1 rays through three BVH layouts ([`layouts`]).
+//! Also, per scene, the same depth-1 rays through three BVH layouts, and unsorted against
+//! sorted against streamed, single-threaded ([`layouts`]).
 //!
 //! Scenes: the Cornell box and the Cornell box filled with spheres at about 10 k, 1 M and
-//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images), generated here.
+//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images, 100 k rays), generated here.
 
 mod layouts;
 
@@ -48,18 +51,9 @@ pub struct BenchArgs {
     /// Renders per mode; the one with the median time is reported (default 3, quick 1).
     #[arg(long)]
     pub repeat: Option<usize>,
-    /// Clustering: solid angle ε of a direction bin, in steradians.
-    #[arg(long, default_value_t = 0.8)]
-    pub cluster_eps: f32,
-    /// Clustering: origin cells per axis as a power of two.
-    #[arg(long, default_value_t = 2)]
-    pub cluster_cell: u32,
-    /// Clustering: minimum cluster size.
-    #[arg(long, default_value_t = 256)]
-    pub cluster_min: u32,
-    /// Clustering: maximum cluster size.
-    #[arg(long, default_value_t = 4096)]
-    pub cluster_max: u32,
+    /// How rays are clustered.
+    #[command(flatten)]
+    pub cluster: crate::cli::ClusterArgs,
     /// Only the scenes whose name contains this.
     #[arg(long)]
     pub only: Option<String>,
@@ -319,12 +313,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         height: size,
         spp,
         max_depth: 5,
-        cluster: crate::cluster::ClusterParams {
-            dir_bins: crate::cluster::ClusterParams::dir_bins_for_solid_angle(args.cluster_eps),
-            origin_level: args.cluster_cell,
-            min_size: args.cluster_min,
-            max_size: args.cluster_max,
-        },
+        cluster: args.cluster.params(),
         ..RenderSettings::default()
     };
     let mut scenes: Vec<(String, Box<dyn Fn() -> Scene + Sync>)> = vec![(
