@@ -15,7 +15,7 @@ use clustrace_common::gltf_load;
 use clustrace_common::trace::Traversal;
 
 use crate::backend::LocalBackend;
-use crate::cluster::ClusterParams;
+use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::render::{self, Mode, Prepared, RenderSettings};
 
 /// Distributed path tracer with deferred, clustered tracing of secondary rays.
@@ -91,6 +91,11 @@ pub struct RenderArgs {
     #[arg(long, value_parser = parse_traversal, default_value = "per-ray")]
     #[serde(skip)]
     pub traversal: TraversalArg,
+    /// Clustered mode: sort every depth's rays (always), or only where it is expected to pay
+    /// (auto: many rays over a BVH larger than the caches). Never changes the image.
+    #[arg(long, value_enum, default_value_t = ClusterPolicy::Auto)]
+    #[serde(skip)]
+    pub cluster_policy: ClusterPolicy,
     /// Most paths in flight per pass (bounds memory; never changes the image).
     #[arg(long, default_value_t = 1 << 20)]
     pub paths_in_flight: usize,
@@ -189,6 +194,7 @@ impl RenderArgs {
             cluster: self.cluster.params(),
             max_paths_in_flight: self.paths_in_flight,
             traversal: self.traversal.0,
+            cluster_policy: self.cluster_policy,
             ..RenderSettings::default()
         }
     }

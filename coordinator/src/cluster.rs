@@ -55,6 +55,39 @@ impl ClusterParams {
     }
 }
 
+/// When clustered mode sorts a depth's rays.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ClusterPolicy {
+    /// Sort every depth.
+    Always,
+    /// Sort a depth only where it is expected to pay (see [`decide`]).
+    #[default]
+    Auto,
+}
+
+/// Rays per depth below which sorting is not expected to pay: at about 150 k rays per depth
+/// sorted tracing was 0.97–1.07× unsorted, at 1 M it was 1.2–1.7× (BENCHMARKS.md).
+pub const AUTO_MIN_RAYS: usize = 256 * 1024;
+
+/// BVH size below which sorting is not expected to pay: such a tree stays in the caches
+/// whatever the ray order, and the sort is pure cost (the 10 k-triangle scene, 1 MB).
+pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
+
+/// Whether to sort a depth of `rays` rays over a BVH of `bvh_bytes`, and why.
+pub fn decide(policy: ClusterPolicy, rays: usize, bvh_bytes: usize) -> (bool, &'static str) {
+    match policy {
+        ClusterPolicy::Always => (true, "policy always"),
+        ClusterPolicy::Auto if rays < AUTO_MIN_RAYS => {
+            (false, "too few rays for coherent clusters")
+        }
+        ClusterPolicy::Auto if bvh_bytes < AUTO_MIN_BVH_BYTES => {
+            (false, "the BVH fits in cache: sorting only costs")
+        }
+        ClusterPolicy::Auto => (true, "many rays over a BVH larger than the caches"),
+    }
+}
+
 /// The rays of one depth in cluster order.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Clustering {
@@ -270,6 +303,14 @@ mod tests {
         let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         assert_eq!(c.clusters.len(), 2);
         assert_eq!(c.clusters[0].len, 100);
+    }
+
+    #[test]
+    fn auto_policy_sorts_only_many_rays_over_a_large_bvh() {
+        assert!(decide(ClusterPolicy::Always, 10, 10).0);
+        assert!(!decide(ClusterPolicy::Auto, 1000, 1 << 30).0);
+        assert!(!decide(ClusterPolicy::Auto, 1 << 20, 1 << 20).0);
+        assert!(decide(ClusterPolicy::Auto, 1 << 20, 1 << 30).0);
     }
 
     #[test]

@@ -48,6 +48,8 @@ pub struct RayStats {
     pub cluster_s: f64,
     /// Seconds tracing.
     pub traverse_s: f64,
+    /// Whether the rays were sorted into clusters (clustered mode), and why, per pass.
+    pub sorted: Vec<(bool, String)>,
 }
 
 impl RayStats {

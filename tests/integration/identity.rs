@@ -6,7 +6,7 @@ use std::path::Path;
 use clustrace_common::gltf_load;
 use clustrace_common::procedural;
 use clustrace_common::trace::Traversal;
-use clustrace_coordinator::cluster::ClusterParams;
+use clustrace_coordinator::cluster::{ClusterParams, ClusterPolicy};
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
 use clustrace_tests::{render_film, shared_scenes};
 
@@ -61,6 +61,7 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
             max_paths_in_flight: paths,
             cluster,
             traversal,
+            cluster_policy: ClusterPolicy::Always,
             ..base.clone()
         };
         let (film, stats) = render_film(prepared, &s, threads);

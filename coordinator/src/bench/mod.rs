@@ -29,6 +29,8 @@ use crate::render::{self, Mode, Prepared, RenderSettings};
 use crate::stats::RenderStats;
 use clustrace_common::trace::Traversal;
 
+use crate::cluster::ClusterPolicy;
+
 /// Options of `clustrace bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
@@ -154,20 +156,47 @@ fn bench_scene(
     let mut modes = Vec::new();
     let mut images = Vec::new();
     let all_configs = [
-        ("classic", Mode::Classic, Traversal::PerRay),
-        ("wavefront", Mode::Wavefront, Traversal::PerRay),
-        ("clustered", Mode::Clustered, Traversal::PerRay),
-        ("clustered-stream", Mode::Clustered, Traversal::Stream),
+        (
+            "classic",
+            Mode::Classic,
+            Traversal::PerRay,
+            ClusterPolicy::Always,
+        ),
+        (
+            "wavefront",
+            Mode::Wavefront,
+            Traversal::PerRay,
+            ClusterPolicy::Always,
+        ),
+        (
+            "clustered",
+            Mode::Clustered,
+            Traversal::PerRay,
+            ClusterPolicy::Always,
+        ),
+        (
+            "clustered-stream",
+            Mode::Clustered,
+            Traversal::Stream,
+            ClusterPolicy::Always,
+        ),
+        (
+            "clustered-auto",
+            Mode::Clustered,
+            Traversal::PerRay,
+            ClusterPolicy::Auto,
+        ),
     ];
     let configs = if rays_only {
         &all_configs[..0]
     } else {
         &all_configs[..]
     };
-    for &(label, mode, traversal) in configs {
+    for &(label, mode, traversal, cluster_policy) in configs {
         let s = RenderSettings {
             mode,
             traversal,
+            cluster_policy,
             ..settings.clone()
         };
         // Repeat, keep the run of median render time: the machine is shared and noisy.

@@ -24,7 +24,7 @@ use clustrace_common::light::LightSet;
 use clustrace_common::scene::Scene;
 use clustrace_common::trace::{TraceBackend, Traversal};
 
-use crate::cluster::ClusterParams;
+use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::stats::RenderStats;
 use path::ShadingContext;
 
@@ -78,6 +78,8 @@ pub struct RenderSettings {
     pub cluster: ClusterParams,
     /// How a cluster's rays are traversed (clustered mode; wavefront is always per ray).
     pub traversal: Traversal,
+    /// When clustered mode sorts a depth's rays.
+    pub cluster_policy: ClusterPolicy,
     /// Work-unit size of unclustered wavefront tracing.
     pub chunk_size: u32,
     /// Most paths in flight in one pass.
@@ -98,6 +100,7 @@ impl Default for RenderSettings {
             rr_depth: 3,
             cluster: ClusterParams::default(),
             traversal: Traversal::PerRay,
+            cluster_policy: ClusterPolicy::Auto,
             chunk_size: 256,
             max_paths_in_flight: 1 << 20,
         }
@@ -244,9 +247,14 @@ pub fn render(
         let range = first..first + count;
         let samples = match settings.mode {
             Mode::Classic => classic::render_pass(&ctx, &prepared.bvh, range, &mut stats),
-            Mode::Wavefront | Mode::Clustered => {
-                wavefront::render_pass(&ctx, settings, backend, range, &mut stats)
-            }
+            Mode::Wavefront | Mode::Clustered => wavefront::render_pass(
+                &ctx,
+                settings,
+                backend,
+                prepared.bvh.memory_bytes(),
+                range,
+                &mut stats,
+            ),
         };
         for (pixel, radiance, alpha) in samples {
             if radiance.is_finite() {

@@ -27,26 +27,33 @@ use super::{Mode, PathSample, RenderSettings};
 use crate::cluster::{self, Clustering};
 use crate::stats::{RayStats, RenderStats};
 
-/// Puts the rays `ids` in trace order: clusters in clustered mode, path order otherwise.
-fn order_rays(
-    settings: &RenderSettings,
+/// What the trace stages of a pass share.
+struct StageContext<'a> {
+    settings: &'a RenderSettings,
     bounds: (Vec3, Vec3),
-    rays: &[Ray],
-    ids: &[u32],
-) -> Clustering {
-    match settings.mode {
-        Mode::Clustered => cluster::cluster(rays, ids, bounds.0, bounds.1, &settings.cluster),
-        _ => Clustering {
-            order: ids.to_vec(),
-            clusters: cluster::chunks(ids.len(), settings.chunk_size),
-        },
+    bvh_bytes: usize,
+}
+
+/// Puts the rays `ids` in trace order: clusters in clustered mode where the policy says
+/// sorting pays, path order in fixed chunks otherwise; records the decision.
+fn order_rays(sc: &StageContext, rays: &[Ray], ids: &[u32], stats: &mut RayStats) -> Clustering {
+    let settings = sc.settings;
+    if settings.mode == Mode::Clustered {
+        let (sort, why) = cluster::decide(settings.cluster_policy, ids.len(), sc.bvh_bytes);
+        stats.sorted.push((sort, why.to_string()));
+        if sort {
+            return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &settings.cluster);
+        }
+    }
+    Clustering {
+        order: ids.to_vec(),
+        clusters: cluster::chunks(ids.len(), settings.chunk_size),
     }
 }
 
 /// One trace stage: order, trace with `trace`, scatter the results by ray id into `out`.
 fn trace_stage<T: Copy + Send + Default>(
-    settings: &RenderSettings,
-    bounds: (Vec3, Vec3),
+    sc: &StageContext,
     rays: &[Ray],
     ids: &[u32],
     out: &mut [T],
@@ -54,7 +61,7 @@ fn trace_stage<T: Copy + Send + Default>(
     trace: impl FnOnce(&Clustering, &mut [T]) -> clustrace_common::bvh::TraceCounters,
 ) -> usize {
     let t = Instant::now();
-    let clustering = order_rays(settings, bounds, rays, ids);
+    let clustering = order_rays(sc, rays, ids, stats);
     stats.cluster_s += t.elapsed().as_secs_f64();
     let t = Instant::now();
     let mut sorted = vec![T::default(); clustering.order.len()];
@@ -76,10 +83,15 @@ pub fn render_pass(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
+    bvh_bytes: usize,
     range: Range<u64>,
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
-    let bounds = ctx.scene.bounds();
+    let sc = StageContext {
+        settings,
+        bounds: ctx.scene.bounds(),
+        bvh_bytes,
+    };
     // Clusters are traced as the settings say; unclustered chunks always ray by ray.
     let traversal = match settings.mode {
         Mode::Clustered => settings.traversal,
@@ -112,15 +124,9 @@ pub fn render_pass(
     while !active.is_empty() {
         let d = stats.depth(depth);
         // order + traverse
-        let stage_bytes = trace_stage(
-            settings,
-            bounds,
-            &rays,
-            &active,
-            &mut hits,
-            &mut d.closest,
-            |c, out| backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out),
-        );
+        let stage_bytes = trace_stage(&sc, &rays, &active, &mut hits, &mut d.closest, |c, out| {
+            backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out)
+        });
         peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
 
         // shade: every live path, in parallel, each touching only its own entries
@@ -156,8 +162,7 @@ pub fn render_pass(
         let shadow_ids: Vec<u32> = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
         if !shadow_ids.is_empty() {
             let stage_bytes = trace_stage(
-                settings,
-                bounds,
+                &sc,
                 &shadow_rays,
                 &shadow_ids,
                 &mut occluded,
