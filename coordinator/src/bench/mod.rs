@@ -192,28 +192,30 @@ fn bench_scene(
     } else {
         &all_configs[..]
     };
-    for &(label, mode, traversal, cluster_policy) in configs {
-        let s = RenderSettings {
-            mode,
-            traversal,
-            cluster_policy,
-            ..settings.clone()
-        };
-        // Repeat, keep the run of median render time: the machine is shared and noisy.
-        let mut runs = Vec::new();
-        for _ in 0..repeat.max(1) {
+    // Repeat round-robin over the configurations, so that a burst of load on the shared
+    // machine hits them all alike; keep each configuration's run of median render time.
+    let mut runs: Vec<Vec<render::RenderOutput>> = configs.iter().map(|_| Vec::new()).collect();
+    for _ in 0..repeat.max(1) {
+        for (k, &(label, mode, traversal, cluster_policy)) in configs.iter().enumerate() {
+            let s = RenderSettings {
+                mode,
+                traversal,
+                cluster_policy,
+                ..settings.clone()
+            };
             let t = Instant::now();
             let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
             eprintln!(
-                "bench: {name}: {} in {:.2} s",
-                label,
+                "bench: {name}: {label} in {:.2} s",
                 t.elapsed().as_secs_f64()
             );
-            runs.push(out);
+            images.push(out.film.pixels());
+            runs[k].push(out);
         }
+    }
+    for (&(label, mode, _, _), mut runs) in configs.iter().zip(runs) {
         runs.sort_by(|a, b| a.stats.totals.render_s.total_cmp(&b.stats.totals.render_s));
         let out = runs.swap_remove(runs.len() / 2);
-        images.extend(runs.iter().map(|r| r.film.pixels()));
         let stats = out.stats;
         let (rays, traverse_s, cluster_s) =
             stats
