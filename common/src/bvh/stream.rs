@@ -192,6 +192,8 @@ mod tests {
             .collect()
     }
 
+    /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays: closest hits and
+    /// occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
@@ -199,7 +201,7 @@ mod tests {
         let mut scratch = StreamScratch::default();
         let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
         for seed in 0..4u64 {
-            let rays = hard_rays(&scene, 50_000, seed);
+            let rays = hard_rays(&scene, 250_000, seed);
             for (c, chunk) in (0..rays.len() as u32)
                 .collect::<Vec<_>>()
                 .chunks(1 + 97 * seed as usize)
