@@ -11,9 +11,14 @@
 //! sorted against streamed, single-threaded ([`layouts`]).
 //!
 //! Scenes: the Cornell box and the Cornell box filled with spheres at about 10 k, 1 M and
-//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images, 100 k rays), generated here.
+//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images, 100 k rays), generated here,
+//! and the largest real model of `--shared` (MetalRoughSpheresNoTextures, 1 M triangles)
+//! when it is there.
 
 mod layouts;
+
+/// The largest real model of ../shared/scenes (1 M triangles, 98 instanced spheres).
+const REAL_MODEL: &str = "MetalRoughSpheresNoTextures/glTF-Binary/MetalRoughSpheresNoTextures.glb";
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -59,6 +64,9 @@ pub struct BenchArgs {
     /// Only the scenes whose name contains this.
     #[arg(long)]
     pub only: Option<String>,
+    /// Where the shared sample models are (the real model of the benchmark is read there).
+    #[arg(long, default_value = "../shared/scenes")]
+    pub shared: PathBuf,
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
@@ -347,9 +355,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         cluster: args.cluster.params(),
         ..RenderSettings::default()
     };
-    let mut scenes: Vec<(String, Box<dyn Fn() -> Scene + Sync>)> = vec![(
+    type MakeScene = Box<dyn Fn() -> Result<Scene> + Sync>;
+    let mut scenes: Vec<(String, MakeScene)> = vec![(
         "cornell-box".into(),
-        Box::new(|| procedural::cornell_box().to_scene()),
+        Box::new(|| Ok(procedural::cornell_box().to_scene())),
     )];
     let sizes: &[usize] = if args.quick {
         &[10_000, 100_000]
@@ -359,8 +368,21 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for &n in sizes {
         scenes.push((
             format!("spheres-{}k", n / 1000),
-            Box::new(move || procedural::cornell_spheres(n).to_scene()),
+            Box::new(move || Ok(procedural::cornell_spheres(n).to_scene())),
         ));
+    }
+    // The largest real model of the shared scenes, when they are there.
+    let real = args.shared.join(REAL_MODEL);
+    if !args.quick && real.is_file() {
+        scenes.push((
+            "metal-rough-spheres".into(),
+            Box::new(move || Ok(clustrace_common::gltf_load::load(&real)?.scene)),
+        ));
+    } else if !args.quick {
+        eprintln!(
+            "bench: skipped the real model: {} is absent",
+            real.display()
+        );
     }
     let mut results = Vec::new();
     for (name, make) in &scenes {
@@ -371,7 +393,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         {
             continue;
         }
-        let scene = make();
+        let scene = make()?;
         let r = pool
             .install(|| bench_scene(name, scene, &settings, repeat, args.rays_only, layout_rays))?;
         results.push(r);
