@@ -74,10 +74,18 @@ pub const AUTO_MIN_RAYS: usize = 256 * 1024;
 /// whatever the ray order, and the sort is pure cost (the 10 k-triangle scene, 1 MB).
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
 
-/// Whether to sort a depth of `rays` rays over a BVH of `bvh_bytes`, and why.
-pub fn decide(policy: ClusterPolicy, rays: usize, bvh_bytes: usize) -> (bool, &'static str) {
+/// Whether to sort `rays` rays over a BVH of `bvh_bytes`, and why. Camera rays are never
+/// sorted by the automatic policy: generated in tile order they are coherent already, and
+/// sorting them lost (0.89× on the largest real model, BENCHMARKS.md).
+pub fn decide(
+    policy: ClusterPolicy,
+    camera_rays: bool,
+    rays: usize,
+    bvh_bytes: usize,
+) -> (bool, &'static str) {
     match policy {
         ClusterPolicy::Always => (true, "policy always"),
+        ClusterPolicy::Auto if camera_rays => (false, "camera rays are coherent in tile order"),
         ClusterPolicy::Auto if rays < AUTO_MIN_RAYS => {
             (false, "too few rays for coherent clusters")
         }
@@ -307,10 +315,11 @@ mod tests {
 
     #[test]
     fn auto_policy_sorts_only_many_rays_over_a_large_bvh() {
-        assert!(decide(ClusterPolicy::Always, 10, 10).0);
-        assert!(!decide(ClusterPolicy::Auto, 1000, 1 << 30).0);
-        assert!(!decide(ClusterPolicy::Auto, 1 << 20, 1 << 20).0);
-        assert!(decide(ClusterPolicy::Auto, 1 << 20, 1 << 30).0);
+        assert!(decide(ClusterPolicy::Always, true, 10, 10).0);
+        assert!(!decide(ClusterPolicy::Auto, false, 1000, 1 << 30).0);
+        assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 20).0);
+        assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, 1 << 30).0);
+        assert!(decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 30).0);
     }
 
     #[test]

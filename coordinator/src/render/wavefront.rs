@@ -36,10 +36,21 @@ struct StageContext<'a> {
 
 /// Puts the rays `ids` in trace order: clusters in clustered mode where the policy says
 /// sorting pays, path order in fixed chunks otherwise; records the decision.
-fn order_rays(sc: &StageContext, rays: &[Ray], ids: &[u32], stats: &mut RayStats) -> Clustering {
+fn order_rays(
+    sc: &StageContext,
+    camera_rays: bool,
+    rays: &[Ray],
+    ids: &[u32],
+    stats: &mut RayStats,
+) -> Clustering {
     let settings = sc.settings;
     if settings.mode == Mode::Clustered {
-        let (sort, why) = cluster::decide(settings.cluster_policy, ids.len(), sc.bvh_bytes);
+        let (sort, why) = cluster::decide(
+            settings.cluster_policy,
+            camera_rays,
+            ids.len(),
+            sc.bvh_bytes,
+        );
         stats.sorted.push((sort, why.to_string()));
         if sort {
             return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &settings.cluster);
@@ -54,6 +65,7 @@ fn order_rays(sc: &StageContext, rays: &[Ray], ids: &[u32], stats: &mut RayStats
 /// One trace stage: order, trace with `trace`, scatter the results by ray id into `out`.
 fn trace_stage<T: Copy + Send + Default>(
     sc: &StageContext,
+    camera_rays: bool,
     rays: &[Ray],
     ids: &[u32],
     out: &mut [T],
@@ -61,7 +73,7 @@ fn trace_stage<T: Copy + Send + Default>(
     trace: impl FnOnce(&Clustering, &mut [T]) -> clustrace_common::bvh::TraceCounters,
 ) -> usize {
     let t = Instant::now();
-    let clustering = order_rays(sc, rays, ids, stats);
+    let clustering = order_rays(sc, camera_rays, rays, ids, stats);
     stats.cluster_s += t.elapsed().as_secs_f64();
     let t = Instant::now();
     let mut sorted = vec![T::default(); clustering.order.len()];
@@ -124,9 +136,15 @@ pub fn render_pass(
     while !active.is_empty() {
         let d = stats.depth(depth);
         // order + traverse
-        let stage_bytes = trace_stage(&sc, &rays, &active, &mut hits, &mut d.closest, |c, out| {
-            backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out)
-        });
+        let stage_bytes = trace_stage(
+            &sc,
+            depth == 0,
+            &rays,
+            &active,
+            &mut hits,
+            &mut d.closest,
+            |c, out| backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out),
+        );
         peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
 
         // shade: every live path, in parallel, each touching only its own entries
@@ -163,6 +181,7 @@ pub fn render_pass(
         if !shadow_ids.is_empty() {
             let stage_bytes = trace_stage(
                 &sc,
+                false,
                 &shadow_rays,
                 &shadow_ids,
                 &mut occluded,
