@@ -131,3 +131,25 @@ fn textured_model_is_bit_identical_across_modes() {
         assert_all_identical(&prepared, &settings);
     }
 }
+
+/// Memory does not grow with the sample count: a render never holds more than
+/// `max_paths_in_flight` paths, whatever the spp, and takes as many passes as needed.
+#[test]
+fn passes_bound_the_paths_in_flight() {
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    for spp in [1u32, 8] {
+        let settings = RenderSettings {
+            width: 20,
+            height: 10,
+            spp,
+            max_paths_in_flight: 150,
+            ..RenderSettings::default()
+        };
+        let (_, stats) = render_film(&prepared, &settings, 2);
+        let total = 20 * 10 * u64::from(spp);
+        assert_eq!(stats.totals.paths_in_flight, 150);
+        assert_eq!(stats.totals.passes, total.div_ceil(150));
+        assert_eq!(stats.depths[0].closest.rays, total);
+        assert!(stats.totals.bytes_per_path_in_flight > 0.0);
+    }
+}
