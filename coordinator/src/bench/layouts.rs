@@ -2,7 +2,10 @@
 //! obvhs' own BVH2 traversal and obvhs' CWBVH (8-wide compressed nodes, SIMD node tests),
 //! each calling our watertight triangle test, one thread, the same depth-1 rays.
 
+use std::path::Path;
 use std::time::Instant;
+
+use anyhow::{Context, Result};
 
 use obvhs::ray::{Ray as ObvhsRay, RayHit};
 use serde::Serialize;
@@ -87,7 +90,12 @@ fn mrays_per_s(rays: usize, start: Instant) -> f64 {
 
 /// Measures the three layouts on `count` depth-1 rays of `prepared`'s scene, and sorting
 /// and streaming with clustering parameters `params`.
-pub fn compare(prepared: &Prepared, params: &ClusterParams, count: u32) -> LayoutResult {
+pub fn compare(
+    prepared: &Prepared,
+    params: &ClusterParams,
+    count: u32,
+    dump: Option<&Path>,
+) -> Result<LayoutResult> {
     let rays = bounce_rays(prepared, count);
     let tris = &prepared.scene.positions;
     let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
@@ -113,6 +121,9 @@ pub fn compare(prepared: &Prepared, params: &ClusterParams, count: u32) -> Layou
         .map(|r| prepared.bvh.closest(r, &mut counters).t)
         .collect();
     let ours_bvh2 = mrays_per_s(rays.len(), start);
+    if let Some(prefix) = dump {
+        dump_rays(prefix, &prepared.scene.positions, &rays, &ours, ours_bvh2)?;
+    }
 
     let intersect = |indices: &[u32], ray: &ObvhsRay, id: usize| {
         let [p0, p1, p2] = tris[indices[id] as usize];
@@ -179,7 +190,7 @@ pub fn compare(prepared: &Prepared, params: &ClusterParams, count: u32) -> Layou
     }
     let sorted_stream = mrays_per_s(rays.len(), start);
     let n = rays.len().max(1) as f64;
-    LayoutResult {
+    Ok(LayoutResult {
         sorted_per_ray_mrays_per_s: sorted_per_ray,
         sorted_stream_mrays_per_s: sorted_stream,
         clusters: clustering.clusters.len(),
@@ -197,5 +208,40 @@ pub fn compare(prepared: &Prepared, params: &ClusterParams, count: u32) -> Layou
             .zip(&cw)
             .filter(|(a, b)| a.to_bits() != b.to_bits())
             .count(),
-    }
+    })
+}
+
+/// Writes the triangles (9 f32 each), the rays (origin and direction, 6 f32 each), our hit
+/// distances (f32, infinity for a miss) and our single-thread rate, little-endian, as
+/// `<prefix>.tris.f32`, `.rays.f32`, `.t.f32` and `.json`: the input of
+/// `coordinator/scripts/embree_compare.py`.
+fn dump_rays(
+    prefix: &Path,
+    tris: &[[glam::Vec3; 3]],
+    rays: &[Ray],
+    t: &[f32],
+    mrays_per_s: f64,
+) -> Result<()> {
+    let write = |ext: &str, floats: &mut dyn Iterator<Item = f32>| -> Result<()> {
+        let path = prefix.with_extension(ext);
+        let bytes: Vec<u8> = floats.flat_map(f32::to_le_bytes).collect();
+        std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))
+    };
+    write(
+        "tris.f32",
+        &mut tris
+            .iter()
+            .flat_map(|t| t.iter().flat_map(|v| v.to_array())),
+    )?;
+    write(
+        "rays.f32",
+        &mut rays
+            .iter()
+            .flat_map(|r| r.origin.to_array().into_iter().chain(r.dir.to_array())),
+    )?;
+    write("t.f32", &mut t.iter().copied())?;
+    let json = serde_json::json!({"rays": rays.len(), "triangles": tris.len(), "ours_bvh2_mrays_per_s": mrays_per_s});
+    let path = prefix.with_extension("json");
+    std::fs::write(&path, json.to_string())
+        .with_context(|| format!("cannot write {}", path.display()))
 }

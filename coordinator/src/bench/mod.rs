@@ -67,6 +67,10 @@ pub struct BenchArgs {
     /// Where the shared sample models are (the real model of the benchmark is read there).
     #[arg(long, default_value = "../shared/scenes")]
     pub shared: PathBuf,
+    /// Write each scene's triangles, depth-1 rays and our hits into this directory, for
+    /// `coordinator/scripts/embree_compare.py`.
+    #[arg(long)]
+    pub dump_rays: Option<PathBuf>,
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
@@ -156,6 +160,7 @@ fn bench_scene(
     repeat: usize,
     rays_only: bool,
     layout_rays: u32,
+    dump: Option<&std::path::Path>,
 ) -> Result<SceneResult> {
     let triangles = scene.triangle_count();
     eprintln!("bench: {name}: {triangles} triangles, building the BVH");
@@ -256,7 +261,12 @@ fn bench_scene(
         bvh_build_s: prepared.bvh_build_s,
         identical_images,
         modes,
-        layouts: layouts::compare(&prepared, &settings.cluster, layout_rays),
+        layouts: layouts::compare(
+            &prepared,
+            &settings.cluster,
+            layout_rays,
+            dump.map(|d| d.join(name)).as_deref(),
+        )?,
     })
 }
 
@@ -384,6 +394,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             real.display()
         );
     }
+    if let Some(d) = &args.dump_rays {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
     let mut results = Vec::new();
     for (name, make) in &scenes {
         if args
@@ -394,8 +407,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             continue;
         }
         let scene = make()?;
-        let r = pool
-            .install(|| bench_scene(name, scene, &settings, repeat, args.rays_only, layout_rays))?;
+        let r = pool.install(|| {
+            bench_scene(
+                name,
+                scene,
+                &settings,
+                repeat,
+                args.rays_only,
+                layout_rays,
+                args.dump_rays.as_deref(),
+            )
+        })?;
         results.push(r);
     }
     let report = BenchReport {
