@@ -457,6 +457,19 @@ impl Loader<'_> {
             }
             if let Some(indices) = primitive.indices() {
                 self.check_accessor(&format!("{label} indices"), &indices)?;
+                // The gltf reader panics on other index types (files loaded without
+                // validation, as KHR_mesh_quantization ones are, can have them).
+                use gltf::accessor::{DataType, Dimensions};
+                if !matches!(
+                    indices.data_type(),
+                    DataType::U8 | DataType::U16 | DataType::U32
+                ) || indices.dimensions() != Dimensions::Scalar
+                {
+                    return Err(self.invalid(format!(
+                        "{label} indices (accessor {}): must be unsigned integer scalars",
+                        indices.index()
+                    )));
+                }
             }
             let attribute = |sem: &gltf::Semantic| {
                 primitive

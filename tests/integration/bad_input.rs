@@ -219,3 +219,12 @@ fn bad_settings_are_refused_before_rendering() {
         assert!(!output.exists());
     }
 }
+
+#[test]
+fn float_indices() {
+    let c = Case::new("float-indices");
+    let (mut json, data) = Case::cornell();
+    json["accessors"][2]["componentType"] = serde_json::json!(5126);
+    let scene = c.write_embedded("float-indices.gltf", json, &data);
+    c.assert_refused(&scene, &c.dir.join("out.exr"), &["float-indices.gltf"]);
+}
