@@ -73,11 +73,6 @@ impl Bsdf {
         }
     }
 
-    /// The GGX α in use.
-    pub fn alpha(&self) -> f32 {
-        self.alpha
-    }
-
     /// GGX D written as `1 / (π α² ((x² + y²)/α² + z²)²)`, which avoids the cancellation of
     /// `1 − cos²θ` that the textbook form suffers at small α.
     fn d(&self, h: Vec3) -> f32 {

@@ -48,11 +48,6 @@ impl ClusterParams {
     pub fn dir_bins_for_solid_angle(epsilon: f32) -> u32 {
         ((4.0 * std::f32::consts::PI / epsilon).sqrt().ceil() as u32).clamp(1, 1 << 12)
     }
-
-    /// The solid angle of one direction bin, on average.
-    pub fn solid_angle(&self) -> f32 {
-        4.0 * std::f32::consts::PI / (self.dir_bins * self.dir_bins) as f32
-    }
 }
 
 /// When clustered mode sorts a depth's rays.

@@ -7,6 +7,19 @@ use std::process::Command;
 use base64::Engine;
 use clustrace_tests::{binary, repo_root};
 
+/// Runs `clustrace render SCENE -o OUTPUT` at 8×8 pixels with `extra` arguments.
+fn render(scene: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(binary("clustrace"))
+        .arg("render")
+        .arg(scene)
+        .arg("-o")
+        .arg(output)
+        .args(["--width", "8", "--height", "8"])
+        .args(extra)
+        .output()
+        .expect("run clustrace")
+}
+
 struct Case {
     dir: PathBuf,
 }
@@ -21,14 +34,7 @@ impl Case {
 
     /// Renders `scene` to `output`; asserts failure, the words of the message, no output.
     fn assert_refused(&self, scene: &Path, output: &Path, expected: &[&str]) {
-        let out = Command::new(binary("clustrace"))
-            .arg("render")
-            .arg(scene)
-            .arg("-o")
-            .arg(output)
-            .args(["--spp", "1", "--width", "8", "--height", "8"])
-            .output()
-            .expect("run clustrace");
+        let out = render(scene, output, &["--spp", "1"]);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(
             !out.status.success(),
@@ -178,14 +184,7 @@ fn unwritable_output_path() {
     // A directory in place of the output file.
     let dir_output = c.dir.join("a-dir.exr");
     std::fs::create_dir_all(&dir_output).expect("dir");
-    let out = Command::new(binary("clustrace"))
-        .arg("render")
-        .arg(&scene)
-        .arg("-o")
-        .arg(&dir_output)
-        .args(["--spp", "1", "--width", "8", "--height", "8"])
-        .output()
-        .expect("run");
+    let out = render(&scene, &dir_output, &["--spp", "1"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("a-dir.exr"));
 }
@@ -201,15 +200,7 @@ fn bad_settings_are_refused_before_rendering() {
         vec!["--camera", "5"],
         vec!["--threads", "0"],
     ] {
-        let out = Command::new(binary("clustrace"))
-            .arg("render")
-            .arg(&scene)
-            .arg("-o")
-            .arg(&output)
-            .args(["--width", "8", "--height", "8"])
-            .args(&args)
-            .output()
-            .expect("run");
+        let out = render(&scene, &output, &args);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{args:?} accepted");
         assert!(

@@ -59,10 +59,11 @@ pub struct LayoutResult {
 /// hit: the rays of depth 1.
 fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<Ray> {
     let scene = &prepared.scene;
-    let desc = scene.cameras.first().copied().unwrap_or_else(|| {
-        let (lo, hi) = scene.bounds();
-        CameraDesc::framing(lo, hi)
-    });
+    let desc = scene
+        .cameras
+        .first()
+        .copied()
+        .unwrap_or_else(|| CameraDesc::framing(prepared.bounds.0, prepared.bounds.1));
     let camera = Camera::new(&desc, 256, 256);
     let mut counters = TraceCounters::default();
     (0..count)
@@ -160,7 +161,7 @@ pub fn compare(
     let obvhs_bvh2 = mrays_per_s(rays.len(), start);
     // Sorting alone, then streams, on the same rays.
     let ids: Vec<u32> = (0..rays.len() as u32).collect();
-    let (lo, hi) = prepared.scene.bounds();
+    let (lo, hi) = prepared.bounds;
     let start = Instant::now();
     let clustering = cluster::cluster(&rays, &ids, lo, hi, params);
     let cluster_s = start.elapsed().as_secs_f64();

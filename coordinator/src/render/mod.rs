@@ -117,6 +117,8 @@ pub struct Prepared {
     pub lights: LightSet,
     /// Seconds the BVH took to build.
     pub bvh_build_s: f64,
+    /// The scene's bounds (min, max), computed once.
+    pub bounds: (Vec3, Vec3),
 }
 
 impl Prepared {
@@ -126,11 +128,13 @@ impl Prepared {
         let bvh = Arc::new(Bvh::build(&scene.positions));
         let bvh_build_s = start.elapsed().as_secs_f64();
         let lights = LightSet::new(&scene);
+        let bounds = scene.bounds();
         Prepared {
             scene,
             bvh,
             lights,
             bvh_build_s,
+            bounds,
         }
     }
 }
@@ -198,13 +202,14 @@ impl RenderSettings {
         Ok(())
     }
 
-    fn camera(&self, scene: &Scene) -> Camera {
+    fn camera(&self, prepared: &Prepared) -> Camera {
+        let cameras = &prepared.scene.cameras;
         let desc = match self.camera {
-            Some(i) => scene.cameras[i],
-            None => scene.cameras.first().copied().unwrap_or_else(|| {
-                let (lo, hi) = scene.bounds();
-                CameraDesc::framing(lo, hi)
-            }),
+            Some(i) => cameras[i],
+            None => cameras
+                .first()
+                .copied()
+                .unwrap_or_else(|| CameraDesc::framing(prepared.bounds.0, prepared.bounds.1)),
         };
         Camera::new(&desc, self.width, self.height)
     }
@@ -225,7 +230,7 @@ pub fn render(
         pixel_order: &pixel_order,
         scene: &prepared.scene,
         lights: &prepared.lights,
-        camera: settings.camera(&prepared.scene),
+        camera: settings.camera(prepared),
         width: settings.width,
         max_depth: settings.max_depth,
         rr_depth: settings.rr_depth,
@@ -251,7 +256,10 @@ pub fn render(
                 &ctx,
                 settings,
                 backend,
-                prepared.bvh.memory_bytes(),
+                wavefront::SceneFacts {
+                    bounds: prepared.bounds,
+                    bvh_bytes: prepared.bvh.memory_bytes(),
+                },
                 range,
                 &mut stats,
             ),

@@ -27,6 +27,15 @@ use super::{Mode, PathSample, RenderSettings};
 use crate::cluster::{self, Clustering};
 use crate::stats::{RayStats, RenderStats};
 
+/// What the trace stages need to know of the scene, computed once per render.
+#[derive(Clone, Copy, Debug)]
+pub struct SceneFacts {
+    /// The scene's bounds (min, max): the origin grid of the cluster keys.
+    pub bounds: (Vec3, Vec3),
+    /// Bytes of the BVH: the automatic clustering policy's input.
+    pub bvh_bytes: usize,
+}
+
 /// What the trace stages of a pass share.
 struct StageContext<'a> {
     settings: &'a RenderSettings,
@@ -95,14 +104,14 @@ pub fn render_pass(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
-    bvh_bytes: usize,
+    facts: SceneFacts,
     range: Range<u64>,
     stats: &mut RenderStats,
 ) -> Vec<PathSample> {
     let sc = StageContext {
         settings,
-        bounds: ctx.scene.bounds(),
-        bvh_bytes,
+        bounds: facts.bounds,
+        bvh_bytes: facts.bvh_bytes,
     };
     // Clusters are traced as the settings say; unclustered chunks always ray by ray.
     let traversal = match settings.mode {
