@@ -18,6 +18,12 @@ pub struct Cluster {
     pub len: u32,
 }
 
+/// Why a backend could not trace a batch (a farm with no workers left, say). The in-process
+/// backend never fails.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct TraceError(pub String);
+
 /// Something that traces batches of rays against the scene.
 pub trait TraceBackend: Send + Sync {
     /// A short name for statistics.
@@ -32,7 +38,7 @@ pub trait TraceBackend: Send + Sync {
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [Hit],
-    ) -> TraceCounters;
+    ) -> Result<TraceCounters, TraceError>;
 
     /// Occlusion of `rays[order[k]]` (true if anything blocks it), written to `out[k]`.
     fn trace_occluded(
@@ -42,7 +48,7 @@ pub trait TraceBackend: Send + Sync {
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [bool],
-    ) -> TraceCounters;
+    ) -> Result<TraceCounters, TraceError>;
 }
 
 /// How the rays of one cluster are traversed; both give the same bits.

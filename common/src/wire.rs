@@ -25,6 +25,19 @@ pub enum WireError {
         /// The element size.
         size: usize,
     },
+    /// The number of elements is not the number asked for.
+    #[error("{what}: got {got}, expected {want}")]
+    Count {
+        /// What was counted.
+        what: &'static str,
+        /// How many arrived.
+        got: usize,
+        /// How many were asked for.
+        want: usize,
+    },
+    /// The bytes are not in the expected format.
+    #[error("{0}")]
+    Format(&'static str),
     /// An element holds a value no tracer produces.
     #[error("{what} {index}: {problem}")]
     Value {
@@ -133,6 +146,129 @@ pub fn decode_hits(bytes: &[u8]) -> Result<Vec<Hit>, WireError> {
         .collect()
 }
 
+/// Checks the closest hits a worker returned for `rays`: one per ray, a miss exactly in the
+/// [`Hit::MISS`] encoding, a hit on a triangle below `triangles` at a finite `0 < t <= t_max`
+/// with barycentrics in the triangle. Returns the index of the first bad hit and why.
+pub fn check_hits(hits: &[Hit], rays: &[Ray], triangles: usize) -> Result<(), WireError> {
+    if hits.len() != rays.len() {
+        return Err(WireError::Count {
+            what: "hits",
+            got: hits.len(),
+            want: rays.len(),
+        });
+    }
+    for (index, (h, r)) in hits.iter().zip(rays).enumerate() {
+        let bad = |problem| {
+            Err(WireError::Value {
+                what: "hit",
+                index,
+                problem,
+            })
+        };
+        if !h.is_hit() {
+            if h.t.to_bits() != Hit::MISS.t.to_bits() || h.u != 0.0 || h.v != 0.0 {
+                return bad("a miss is not encoded as the miss value");
+            }
+            continue;
+        }
+        if h.prim as usize >= triangles {
+            return bad("primitive id out of range");
+        }
+        if !h.t.is_finite() || h.t <= 0.0 || h.t > r.t_max {
+            return bad("t outside the ray's interval");
+        }
+        const SLACK: f32 = 1e-4;
+        if !(h.u >= -SLACK && h.v >= -SLACK && h.u + h.v <= 1.0 + SLACK) {
+            return bad("barycentrics outside the triangle");
+        }
+    }
+    Ok(())
+}
+
+/// Decodes occlusion results: one byte per ray, 0 (free) or 1 (blocked).
+pub fn decode_occlusion(bytes: &[u8], rays: usize) -> Result<Vec<bool>, WireError> {
+    if bytes.len() != rays {
+        return Err(WireError::Count {
+            what: "occlusion results",
+            got: bytes.len(),
+            want: rays,
+        });
+    }
+    bytes
+        .iter()
+        .enumerate()
+        .map(|(index, &b)| match b {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(WireError::Value {
+                what: "occlusion result",
+                index,
+                problem: "neither 0 nor 1",
+            }),
+        })
+        .collect()
+}
+
+/// First bytes of an encoded scene geometry.
+const GEOMETRY_MAGIC: &[u8; 8] = b"CTGEOM1\0";
+
+/// Encodes the triangles a worker builds its BVH from: a magic, the triangle count (u64) and
+/// nine f32 per triangle. These bytes are what the farm ships and what its hash names.
+pub fn encode_geometry(tris: &[[Vec3; 3]]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(16 + tris.len() * 36);
+    out.extend_from_slice(GEOMETRY_MAGIC);
+    out.extend_from_slice(&(tris.len() as u64).to_le_bytes());
+    for t in tris {
+        for v in t {
+            for c in v.to_array() {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+    }
+    out
+}
+
+/// Decodes [`encode_geometry`]'s bytes, refusing a wrong magic, a count that does not match
+/// the length, and non-finite coordinates.
+pub fn decode_geometry(bytes: &[u8]) -> Result<Vec<[Vec3; 3]>, WireError> {
+    if bytes.len() < 16 || &bytes[..8] != GEOMETRY_MAGIC {
+        return Err(WireError::Format("scene geometry: bad magic or too short"));
+    }
+    let mut count = [0u8; 8];
+    count.copy_from_slice(&bytes[8..16]);
+    let count = u64::from_le_bytes(count);
+    let body = &bytes[16..];
+    if count.checked_mul(36) != Some(body.len() as u64) {
+        return Err(WireError::Count {
+            what: "scene geometry bytes",
+            got: body.len(),
+            want: usize::try_from(count.saturating_mul(36)).unwrap_or(usize::MAX),
+        });
+    }
+    body.chunks_exact(36)
+        .enumerate()
+        .map(|(index, c)| {
+            let v = |k: usize| {
+                Vec3::new(
+                    f32_at(c, k * 12),
+                    f32_at(c, k * 12 + 4),
+                    f32_at(c, k * 12 + 8),
+                )
+            };
+            let t = [v(0), v(1), v(2)];
+            if t.iter().all(|p| p.is_finite()) {
+                Ok(t)
+            } else {
+                Err(WireError::Value {
+                    what: "triangle",
+                    index,
+                    problem: "a coordinate is not finite",
+                })
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -197,5 +333,73 @@ mod tests {
             t_max: -1.0,
         }]);
         assert!(decode_rays(&negative).is_err());
+    }
+
+    #[test]
+    fn geometry_roundtrips_and_bad_geometry_is_refused() {
+        let tris = vec![[Vec3::ZERO, Vec3::X, Vec3::new(0.0, 1.0, -2.5)]; 3];
+        let bytes = encode_geometry(&tris);
+        assert_eq!(bytes.len(), 16 + 3 * 36);
+        assert_eq!(decode_geometry(&bytes).expect("decode"), tris);
+        assert!(decode_geometry(&bytes[..bytes.len() - 1]).is_err());
+        assert!(decode_geometry(b"nonsense-bytes-here").is_err());
+        let mut huge = bytes.clone();
+        huge[8..16].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(matches!(
+            decode_geometry(&huge),
+            Err(WireError::Count { .. })
+        ));
+        let mut nan = bytes;
+        nan[16..20].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert!(matches!(
+            decode_geometry(&nan),
+            Err(WireError::Value { index: 0, .. })
+        ));
+    }
+
+    #[test]
+    fn hit_checks_refuse_what_no_tracer_returns() {
+        let ray = Ray {
+            origin: Vec3::ZERO,
+            dir: Vec3::X,
+            t_max: 2.0,
+        };
+        let good = Hit {
+            t: 1.0,
+            prim: 3,
+            u: 0.25,
+            v: 0.5,
+        };
+        assert!(check_hits(&[good, Hit::MISS], &[ray, ray], 4).is_ok());
+        assert!(matches!(
+            check_hits(&[good], &[ray, ray], 4),
+            Err(WireError::Count { .. })
+        ));
+        let cases = [
+            Hit { prim: 4, ..good },
+            Hit { t: 2.5, ..good },
+            Hit { t: 0.0, ..good },
+            Hit {
+                t: f32::INFINITY,
+                ..good
+            },
+            Hit { u: 0.75, ..good },
+            Hit {
+                t: 1.0,
+                ..Hit::MISS
+            },
+        ];
+        for (k, h) in cases.into_iter().enumerate() {
+            assert!(
+                matches!(
+                    check_hits(&[Hit::MISS, h], &[ray, ray], 4),
+                    Err(WireError::Value { index: 1, .. })
+                ),
+                "case {k}: {h:?}"
+            );
+        }
+        assert_eq!(decode_occlusion(&[0, 1], 2).expect("ok"), vec![false, true]);
+        assert!(decode_occlusion(&[0, 2], 2).is_err());
+        assert!(decode_occlusion(&[0], 2).is_err());
     }
 }

@@ -9,7 +9,7 @@ use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::{Hit, Ray};
 use clustrace_common::trace::Traversal;
 use clustrace_common::trace::{
-    Cluster, TraceBackend, trace_cluster_closest, trace_cluster_occluded,
+    Cluster, TraceBackend, TraceError, trace_cluster_closest, trace_cluster_occluded,
 };
 
 /// Traces on this process's threads.
@@ -75,10 +75,10 @@ impl TraceBackend for LocalBackend {
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [Hit],
-    ) -> TraceCounters {
-        run(order, clusters, out, |ids, slot, c| {
+    ) -> Result<TraceCounters, TraceError> {
+        Ok(run(order, clusters, out, |ids, slot, c| {
             trace_cluster_closest(&self.bvh, traversal, rays, ids, slot, c)
-        })
+        }))
     }
 
     fn trace_occluded(
@@ -88,9 +88,9 @@ impl TraceBackend for LocalBackend {
         order: &[u32],
         clusters: &[Cluster],
         out: &mut [bool],
-    ) -> TraceCounters {
-        run(order, clusters, out, |ids, slot, c| {
+    ) -> Result<TraceCounters, TraceError> {
+        Ok(run(order, clusters, out, |ids, slot, c| {
             trace_cluster_occluded(&self.bvh, traversal, rays, ids, slot, c)
-        })
+        }))
     }
 }

@@ -4,7 +4,8 @@
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -16,6 +17,9 @@ use clustrace_common::trace::Traversal;
 
 use crate::backend::LocalBackend;
 use crate::cluster::{ClusterParams, ClusterPolicy};
+use crate::farm::FarmConfig;
+use crate::farm::job::{FarmJob, render_on_farm};
+use crate::farm::service::TlsFiles;
 use crate::render::{self, Mode, Prepared, RenderSettings};
 
 /// Distributed path tracer with deferred, clustered tracing of secondary rays.
@@ -31,7 +35,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Render a glTF scene to an EXR image (and optionally a PNG preview).
-    Render(RenderArgs),
+    Render(Box<RenderArgs>),
     /// Write one of the built-in scenes as a glTF file.
     Scene(SceneArgs),
     /// Run the benchmark: classic vs wavefront vs clustered on the same rays and BVH.
@@ -102,6 +106,112 @@ pub struct RenderArgs {
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
+    /// Farm: serve this job to workers, or start local ones.
+    #[command(flatten)]
+    #[serde(skip)]
+    pub farm: FarmArgs,
+}
+
+/// The farm options of `render`: without `--listen` or `--workers` the render stays in
+/// process.
+#[derive(Debug, Clone, clap::Args, Default)]
+pub struct FarmArgs {
+    /// Farm: serve this job on ADDR (e.g. 0.0.0.0:7878; port 0 picks one, printed on
+    /// stderr) to workers that dial in; exits when the image is written.
+    #[arg(long, value_name = "ADDR")]
+    pub listen: Option<String>,
+    /// Farm: start N local worker processes on loopback and trace on them.
+    #[arg(long, value_name = "N")]
+    pub workers: Option<usize>,
+    /// Farm: tracing threads of each local worker (default: cores / N, at least 1).
+    #[arg(long)]
+    pub worker_threads: Option<usize>,
+    /// Farm: the worker binary for --workers (default: clustrace-worker beside clustrace).
+    #[arg(long, env = "CLUSTRACE_WORKER_BIN")]
+    pub worker_bin: Option<PathBuf>,
+    /// Farm: workers that must be ready before the render starts.
+    #[arg(long, default_value_t = 1)]
+    pub min_workers: usize,
+    /// Farm: shared token every worker must present.
+    #[arg(long, env = "CLUSTRACE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Farm: TLS certificate chain (PEM) of the coordinator; with --tls-key.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// Farm: TLS private key (PEM) of the coordinator; with --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Farm: seconds before an unanswered task is given to another worker.
+    #[arg(long, default_value_t = 30.0)]
+    pub lease_timeout: f64,
+    /// Farm: seconds to wait with work queued and no worker able to take it, then fail.
+    #[arg(long, default_value_t = 120.0)]
+    pub worker_timeout: f64,
+    /// Farm: largest gRPC message in bytes; tasks are cut to fit.
+    #[arg(long, default_value_t = clustrace_proto::DEFAULT_MAX_MESSAGE_BYTES)]
+    pub max_message_bytes: usize,
+    /// Farm: most rays in one task.
+    #[arg(long, default_value_t = 1 << 16)]
+    pub max_task_rays: usize,
+}
+
+impl FarmArgs {
+    /// Whether the render goes to the farm.
+    pub fn enabled(&self) -> bool {
+        self.listen.is_some() || self.workers.is_some()
+    }
+
+    /// The farm job these options describe; reads the TLS files.
+    pub fn job(&self) -> Result<FarmJob> {
+        let secs = |v: f64, flag: &str| -> Result<Duration> {
+            if v.is_finite() && v > 0.0 {
+                Ok(Duration::from_secs_f64(v))
+            } else {
+                bail!("{flag} must be a positive number of seconds, got {v}")
+            }
+        };
+        if self.workers == Some(0) {
+            bail!("--workers must be at least 1");
+        }
+        if self.listen.is_some() && self.workers.is_some() {
+            bail!("--listen serves remote workers and --workers starts local ones: choose one");
+        }
+        if let Some(t) = &self.token
+            && (t.is_empty() || !t.bytes().all(|b| b.is_ascii_graphic()))
+        {
+            bail!("--token must be non-empty printable ASCII without spaces");
+        }
+        if self.max_message_bytes < 64 << 10 {
+            bail!("--max-message-bytes must be at least 65536");
+        }
+        let read =
+            |p: &PathBuf| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some(TlsFiles {
+                cert: read(c)?,
+                key: read(k)?,
+            }),
+            _ => None,
+        };
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = self.workers.unwrap_or(1);
+        Ok(FarmJob {
+            listen: self.listen.clone(),
+            local_workers: self.workers,
+            local_threads: self.worker_threads.unwrap_or((cores / n).max(1)),
+            worker_bin: self.worker_bin.clone(),
+            min_workers: self.min_workers,
+            config: FarmConfig {
+                token: self.token.clone(),
+                lease_timeout: secs(self.lease_timeout, "--lease-timeout")?,
+                worker_timeout: secs(self.worker_timeout, "--worker-timeout")?,
+                max_message_bytes: self.max_message_bytes,
+                max_task_rays: self.max_task_rays.max(1),
+                ..FarmConfig::default()
+            },
+            tls,
+        })
+    }
 }
 
 /// The clustering options, shared by `render` and `bench`.
@@ -274,6 +384,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         film::check_writable(path)
             .with_context(|| format!("cannot write output {}", path.display()))?;
     }
+    let farm_job = args.farm.enabled().then(|| args.farm.job()).transpose()?;
     let pool = thread_pool(args.threads)?;
     let start = Instant::now();
     let loaded = gltf_load::load(&args.scene)?;
@@ -297,7 +408,6 @@ fn render_command(args: &RenderArgs) -> Result<()> {
             args.scene.display()
         );
     }
-    let backend = LocalBackend::new(prepared.bvh.clone());
     let bar = std::io::stderr().is_terminal().then(|| {
         let bar = indicatif::ProgressBar::new(
             u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
@@ -310,16 +420,43 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         );
         bar
     });
-    let progress = |done: u64, _total: u64| {
-        if let Some(b) = &bar {
-            b.set_position(done);
+    let passes = settings.max_paths_in_flight as u64;
+    let progress = {
+        let bar = bar.clone();
+        move |done: u64, total: u64| {
+            if let Some(b) = &bar {
+                b.set_position(done);
+            }
+            tracing::info!(
+                "pass {}/{} done: {done} of {total} paths",
+                done.div_ceil(passes),
+                total.div_ceil(passes)
+            );
         }
     };
-    let output = pool.install(|| render::render(&prepared, &settings, &backend, &progress))?;
+    let prepared = Arc::new(prepared);
+    let (output, farm_stats) = match farm_job {
+        Some(job) => {
+            let (out, farm) = render_on_farm(
+                prepared.clone(),
+                settings.clone(),
+                job,
+                Arc::new(pool),
+                Arc::new(progress),
+            )?;
+            (out, Some(farm))
+        }
+        None => {
+            let backend = LocalBackend::new(prepared.bvh.clone());
+            let out = pool.install(|| render::render(&prepared, &settings, &backend, &progress))?;
+            (out, None)
+        }
+    };
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
     let mut stats = output.stats;
+    stats.farm = farm_stats;
     stats.scene = crate::stats::SceneStats {
         path: args.scene.display().to_string(),
         triangles: prepared.scene.triangle_count() as u64,

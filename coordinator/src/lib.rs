@@ -6,5 +6,6 @@ pub mod backend;
 pub mod bench;
 pub mod cli;
 pub mod cluster;
+pub mod farm;
 pub mod render;
 pub mod stats;

@@ -148,6 +148,9 @@ pub struct RenderStats {
     pub depths: Vec<DepthStats>,
     /// Totals.
     pub totals: Totals,
+    /// The farm's counters, when the render ran on one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub farm: Option<crate::farm::FarmStats>,
 }
 
 impl RenderStats {

@@ -1,7 +1,9 @@
-//! The clustrace worker's tracing core: decode a task's packed rays, trace them against the
-//! scene's BVH with the shared per-cluster routines of `clustrace_common::trace`, encode the
-//! results. The gRPC client loop around it (hello, credits, scene cache, leases) is the farm
-//! issue's work; this crate holds what does not depend on the network.
+//! The clustrace worker: the tracing core (decode a task's packed rays, trace its clusters
+//! with the shared per-cluster routines of `clustrace_common::trace`, encode the results),
+//! the scene cache, and the gRPC client loop that pulls tasks from a coordinator.
+
+pub mod client;
+pub mod scene_cache;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::Hit;
@@ -17,38 +19,64 @@ pub enum RayKind {
     Occlusion,
 }
 
-/// Traces one task's packed rays; returns the packed results and the work counters.
+/// Traces one task's packed rays, cluster by cluster (`cluster_sizes` sum to the ray count;
+/// empty means one cluster); returns the packed results and the work counters.
 pub fn trace_packed(
     bvh: &Bvh,
     kind: RayKind,
+    traversal: Traversal,
     rays: &[u8],
+    cluster_sizes: &[u32],
 ) -> Result<(Vec<u8>, TraceCounters), WireError> {
     let rays = wire::decode_rays(rays)?;
+    let whole = [rays.len() as u32];
+    let sizes = if cluster_sizes.is_empty() {
+        &whole[..]
+    } else {
+        cluster_sizes
+    };
+    let total: u64 = sizes.iter().map(|&s| u64::from(s)).sum();
+    if total != rays.len() as u64 {
+        return Err(WireError::Count {
+            what: "rays in the task's clusters",
+            got: rays.len(),
+            want: usize::try_from(total).unwrap_or(usize::MAX),
+        });
+    }
     let ids: Vec<u32> = (0..rays.len() as u32).collect();
     let mut counters = TraceCounters::default();
+    let mut at = 0usize;
     let bytes = match kind {
         RayKind::Closest => {
             let mut hits = vec![Hit::MISS; rays.len()];
-            trace_cluster_closest(
-                bvh,
-                Traversal::Stream,
-                &rays,
-                &ids,
-                &mut hits,
-                &mut counters,
-            );
+            for &len in sizes {
+                let r = at..at + len as usize;
+                trace_cluster_closest(
+                    bvh,
+                    traversal,
+                    &rays,
+                    &ids[r.clone()],
+                    &mut hits[r],
+                    &mut counters,
+                );
+                at += len as usize;
+            }
             wire::encode_hits(&hits)
         }
         RayKind::Occlusion => {
             let mut blocked = vec![false; rays.len()];
-            trace_cluster_occluded(
-                bvh,
-                Traversal::Stream,
-                &rays,
-                &ids,
-                &mut blocked,
-                &mut counters,
-            );
+            for &len in sizes {
+                let r = at..at + len as usize;
+                trace_cluster_occluded(
+                    bvh,
+                    traversal,
+                    &rays,
+                    &ids[r.clone()],
+                    &mut blocked[r],
+                    &mut counters,
+                );
+                at += len as usize;
+            }
             blocked.into_iter().map(u8::from).collect()
         }
     };
@@ -82,8 +110,15 @@ mod tests {
                 }
             })
             .collect();
-        let (bytes, counters) =
-            trace_packed(&bvh, RayKind::Closest, &wire::encode_rays(&rays)).expect("trace");
+        let packed = wire::encode_rays(&rays);
+        let (bytes, counters) = trace_packed(
+            &bvh,
+            RayKind::Closest,
+            Traversal::Stream,
+            &packed,
+            &[100, 400],
+        )
+        .expect("trace");
         assert_eq!(counters.rays, 500);
         let hits = wire::decode_hits(&bytes).expect("hits");
         let mut c = TraceCounters::default();
@@ -91,10 +126,21 @@ mod tests {
             assert_eq!(*h, bvh.closest(r, &mut c));
         }
         let (blocked, _) =
-            trace_packed(&bvh, RayKind::Occlusion, &wire::encode_rays(&rays)).expect("trace");
+            trace_packed(&bvh, RayKind::Occlusion, Traversal::PerRay, &packed, &[]).expect("trace");
         for (r, b) in rays.iter().zip(&blocked) {
             assert_eq!(*b == 1, bvh.occluded(r, &mut c));
         }
-        assert!(trace_packed(&bvh, RayKind::Closest, &[1, 2, 3]).is_err());
+        assert!(trace_packed(&bvh, RayKind::Closest, Traversal::PerRay, &[1, 2, 3], &[]).is_err());
+        assert!(
+            trace_packed(
+                &bvh,
+                RayKind::Closest,
+                Traversal::PerRay,
+                &packed,
+                &[100, 399]
+            )
+            .is_err(),
+            "cluster sizes must cover the rays"
+        );
     }
 }

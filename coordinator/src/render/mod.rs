@@ -22,7 +22,7 @@ use clustrace_common::camera::{Camera, CameraDesc};
 use clustrace_common::film::Film;
 use clustrace_common::light::LightSet;
 use clustrace_common::scene::Scene;
-use clustrace_common::trace::{TraceBackend, Traversal};
+use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
 
 use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::stats::RenderStats;
@@ -155,6 +155,17 @@ pub enum SettingsError {
     Invalid(String),
 }
 
+/// Why a render failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    /// The settings were refused before any work started.
+    #[error(transparent)]
+    Settings(#[from] SettingsError),
+    /// The trace backend failed (no farm worker left, say); nothing was written.
+    #[error("tracing failed: {0}")]
+    Trace(#[from] TraceError),
+}
+
 impl RenderSettings {
     /// Checks ranges before any work starts.
     pub fn validate(&self, scene: &Scene) -> Result<(), SettingsError> {
@@ -223,7 +234,7 @@ pub fn render(
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
     progress: &(dyn Fn(u64, u64) + Sync),
-) -> Result<RenderOutput, SettingsError> {
+) -> Result<RenderOutput, RenderError> {
     settings.validate(&prepared.scene)?;
     let pixel_order = tile_order(settings.width, settings.height);
     let ctx = ShadingContext {
@@ -262,7 +273,7 @@ pub fn render(
                 },
                 range,
                 &mut stats,
-            ),
+            )?,
         };
         for (pixel, radiance, alpha) in samples {
             if radiance.is_finite() {

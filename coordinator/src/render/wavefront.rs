@@ -19,8 +19,9 @@ use std::time::Instant;
 use glam::Vec3;
 use rayon::prelude::*;
 
+use clustrace_common::bvh::TraceCounters;
 use clustrace_common::ray::{Hit, Ray};
-use clustrace_common::trace::{TraceBackend, Traversal};
+use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
 
 use super::path::{PathState, ShadingContext};
 use super::{Mode, PathSample, RenderSettings};
@@ -79,23 +80,23 @@ fn trace_stage<T: Copy + Send + Default>(
     ids: &[u32],
     out: &mut [T],
     stats: &mut RayStats,
-    trace: impl FnOnce(&Clustering, &mut [T]) -> clustrace_common::bvh::TraceCounters,
-) -> usize {
+    trace: impl FnOnce(&Clustering, &mut [T]) -> Result<TraceCounters, TraceError>,
+) -> Result<usize, TraceError> {
     let t = Instant::now();
     let clustering = order_rays(sc, camera_rays, rays, ids, stats);
     stats.cluster_s += t.elapsed().as_secs_f64();
     let t = Instant::now();
     let mut sorted = vec![T::default(); clustering.order.len()];
-    let counters = trace(&clustering, &mut sorted);
+    let counters = trace(&clustering, &mut sorted)?;
     for (&id, r) in clustering.order.iter().zip(&sorted) {
         out[id as usize] = *r;
     }
     stats.traverse_s += t.elapsed().as_secs_f64();
     stats.add_trace(&counters, &clustering.clusters);
     // Bytes of the order, the sort pairs and the sorted results, per ray.
-    clustering.order.capacity() * 4
+    Ok(clustering.order.capacity() * 4
         + clustering.order.len() * (12 + 16)
-        + sorted.capacity() * size_of::<T>()
+        + sorted.capacity() * size_of::<T>())
 }
 
 /// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
@@ -107,7 +108,7 @@ pub fn render_pass(
     facts: SceneFacts,
     range: Range<u64>,
     stats: &mut RenderStats,
-) -> Vec<PathSample> {
+) -> Result<Vec<PathSample>, TraceError> {
     let sc = StageContext {
         settings,
         bounds: facts.bounds,
@@ -153,7 +154,7 @@ pub fn render_pass(
             &mut hits,
             &mut d.closest,
             |c, out| backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out),
-        );
+        )?;
         peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
 
         // shade: every live path, in parallel, each touching only its own entries
@@ -198,7 +199,7 @@ pub fn render_pass(
                 |c, out| {
                     backend.trace_occluded(traversal, &shadow_rays, &c.order, &c.clusters, out)
                 },
-            );
+            )?;
             peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
             for &id in &shadow_ids {
                 if !occluded[id as usize] {
@@ -223,8 +224,8 @@ pub fn render_pass(
         + peak_stage_bytes;
     let per_path = pass_bytes as f64 / n.max(1) as f64;
     stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
-    states
+    Ok(states
         .iter()
         .map(|s| (s.pixel, s.radiance, s.alpha))
-        .collect()
+        .collect())
 }

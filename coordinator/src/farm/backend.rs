@@ -1,0 +1,191 @@
+//! The remote trace backend: a batch of clusters becomes tasks of consecutive clusters (a
+//! cluster larger than a task is split; tracing is exact per ray, so the cut never changes a
+//! hit), the farm runs them, and the results are written back in trace order.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use clustrace_common::bvh::TraceCounters;
+use clustrace_common::ray::{Hit, Ray};
+use clustrace_common::trace::{Cluster, TraceBackend, TraceError, Traversal};
+use clustrace_common::wire;
+use clustrace_proto as pb;
+
+use super::{Farm, Kind, Outcome, TaskSpec};
+
+/// Traces on the farm's workers.
+pub struct RemoteBackend {
+    farm: Arc<Farm>,
+}
+
+impl RemoteBackend {
+    /// A backend over `farm`.
+    pub fn new(farm: Arc<Farm>) -> RemoteBackend {
+        RemoteBackend { farm }
+    }
+
+    fn run(
+        &self,
+        kind: Kind,
+        traversal: Traversal,
+        rays: &[Ray],
+        order: &[u32],
+        clusters: &[Cluster],
+        mut write: impl FnMut(usize, Outcome) -> Result<(), TraceError>,
+    ) -> Result<TraceCounters, TraceError> {
+        let t = Instant::now();
+        let task_rays = self.farm.task_rays(order.len());
+        let traversal = match traversal {
+            Traversal::PerRay => pb::Traversal::PerRay,
+            Traversal::Stream => pb::Traversal::Stream,
+        };
+        let tasks: Vec<TaskSpec> = cut_tasks(clusters, task_rays)
+            .into_iter()
+            .map(|sizes| {
+                let start = sizes.0 as usize;
+                let len: u32 = sizes.1.iter().sum();
+                let task_rays: Vec<Ray> = order[start..start + len as usize]
+                    .iter()
+                    .map(|&id| rays[id as usize])
+                    .collect();
+                TaskSpec {
+                    kind,
+                    traversal,
+                    packed: wire::encode_rays(&task_rays),
+                    rays: Arc::new(task_rays),
+                    cluster_sizes: sizes.1,
+                }
+            })
+            .collect();
+        self.farm.note_encode(t.elapsed().as_secs_f64(), task_rays);
+        let mut counters = TraceCounters::default();
+        let mut at = 0;
+        for output in self.farm.run_batch(tasks)? {
+            let len = match &output.outcome {
+                Outcome::Closest(h) => h.len(),
+                Outcome::Occlusion(b) => b.len(),
+            };
+            write(at, output.outcome)?;
+            at += len;
+            counters.add(&output.counters);
+        }
+        Ok(counters)
+    }
+}
+
+/// Groups consecutive clusters into tasks of at most `task_rays` rays, splitting larger
+/// clusters; returns each task's first position in the order and its cluster sizes.
+pub fn cut_tasks(clusters: &[Cluster], task_rays: usize) -> Vec<(u32, Vec<u32>)> {
+    let cap = task_rays.max(1) as u32;
+    let mut tasks = Vec::new();
+    let (mut first, mut sizes, mut total) = (0u32, Vec::new(), 0u32);
+    for c in clusters {
+        let (mut start, mut left) = (c.start, c.len);
+        while left > 0 {
+            if total == 0 {
+                first = start;
+            }
+            let take = left.min(cap - total);
+            sizes.push(take);
+            total += take;
+            start += take;
+            left -= take;
+            if total == cap {
+                tasks.push((first, std::mem::take(&mut sizes)));
+                total = 0;
+            }
+        }
+    }
+    if total > 0 {
+        tasks.push((first, sizes));
+    }
+    tasks
+}
+
+fn mismatch() -> TraceError {
+    TraceError("a result of the wrong kind or length reached the batch".into())
+}
+
+impl TraceBackend for RemoteBackend {
+    fn name(&self) -> String {
+        "farm".into()
+    }
+
+    fn trace_closest(
+        &self,
+        traversal: Traversal,
+        rays: &[Ray],
+        order: &[u32],
+        clusters: &[Cluster],
+        out: &mut [Hit],
+    ) -> Result<TraceCounters, TraceError> {
+        self.run(
+            Kind::Closest,
+            traversal,
+            rays,
+            order,
+            clusters,
+            |at, o| match o {
+                Outcome::Closest(h) => {
+                    out.get_mut(at..at + h.len())
+                        .ok_or_else(mismatch)?
+                        .copy_from_slice(&h);
+                    Ok(())
+                }
+                Outcome::Occlusion(_) => Err(mismatch()),
+            },
+        )
+    }
+
+    fn trace_occluded(
+        &self,
+        traversal: Traversal,
+        rays: &[Ray],
+        order: &[u32],
+        clusters: &[Cluster],
+        out: &mut [bool],
+    ) -> Result<TraceCounters, TraceError> {
+        self.run(
+            Kind::Occlusion,
+            traversal,
+            rays,
+            order,
+            clusters,
+            |at, o| match o {
+                Outcome::Occlusion(b) => {
+                    out.get_mut(at..at + b.len())
+                        .ok_or_else(mismatch)?
+                        .copy_from_slice(&b);
+                    Ok(())
+                }
+                Outcome::Closest(_) => Err(mismatch()),
+            },
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tasks_tile_the_clusters_in_order_and_respect_the_cap() {
+        let clusters = [
+            Cluster { start: 0, len: 3 },
+            Cluster { start: 3, len: 10 },
+            Cluster { start: 13, len: 1 },
+        ];
+        let tasks = cut_tasks(&clusters, 4);
+        assert_eq!(
+            tasks,
+            vec![
+                (0, vec![3, 1]),
+                (4, vec![4]),
+                (8, vec![4]),
+                (12, vec![1, 1])
+            ]
+        );
+        assert_eq!(cut_tasks(&clusters, 100), vec![(0, vec![3, 10, 1])]);
+        assert!(cut_tasks(&[], 4).is_empty());
+    }
+}

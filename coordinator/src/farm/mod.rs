@@ -1,0 +1,846 @@
+//! The farm, coordinator side (DESIGN.md, "The farm"): workers connect to the coordinator's
+//! gRPC server ([`service`]), pull tasks with credits, and return results that are checked
+//! before they are accepted. [`Farm`] is the scheduler: the current batch of tasks, the
+//! leases in flight, the workers and their counters, all behind one mutex whose critical
+//! sections never block. The render thread hands it one batch at a time through
+//! [`backend::RemoteBackend`] and waits; the server's tasks feed it worker messages.
+//!
+//! Rules (invariant 3, no lost work): every dispatch is a new lease; a lease that expires or
+//! whose worker disconnects puts the task back at the front of the queue; a result whose
+//! lease is not active (late or duplicate) is dropped; a result that fails its checks is
+//! rejected and the task re-queued; a worker that fails `max_failures` tasks of the job is
+//! blocklisted. Each result returns the credit its task took.
+
+pub mod backend;
+pub mod job;
+pub mod local;
+pub mod service;
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::mpsc::UnboundedSender;
+
+use clustrace_common::bvh::{Bvh, TraceCounters};
+use clustrace_common::ray::{Hit, Ray};
+use clustrace_common::trace::TraceError;
+use clustrace_common::wire;
+use clustrace_proto as pb;
+use pb::coordinator_message::Msg as Out;
+
+/// How the farm schedules and checks work.
+#[derive(Clone, Debug)]
+pub struct FarmConfig {
+    /// Shared token every call must carry; `None` accepts any caller.
+    pub token: Option<String>,
+    /// A task not answered within this time is re-queued.
+    pub lease_timeout: Duration,
+    /// With work queued and no worker able to take it for this long, the render fails.
+    pub worker_timeout: Duration,
+    /// Largest gRPC message sent or accepted; tasks are cut to fit.
+    pub max_message_bytes: usize,
+    /// Most rays in one task.
+    pub max_task_rays: usize,
+    /// Seconds one task should take on one worker thread.
+    pub target_task_s: f64,
+    /// Failed tasks (rejected, failed or expired) after which a worker is blocklisted.
+    pub max_failures: u32,
+    /// Rays of each result re-traced on the coordinator and compared bit for bit.
+    pub spot_checks: usize,
+}
+
+impl Default for FarmConfig {
+    fn default() -> Self {
+        FarmConfig {
+            token: None,
+            lease_timeout: Duration::from_secs(30),
+            worker_timeout: Duration::from_secs(120),
+            max_message_bytes: pb::DEFAULT_MAX_MESSAGE_BYTES,
+            max_task_rays: 1 << 16,
+            target_task_s: 0.03,
+            max_failures: 3,
+            spot_checks: 2,
+        }
+    }
+}
+
+/// The job's scene as the farm ships it: the encoded geometry and its BLAKE3 hash.
+pub struct SceneBlob {
+    /// BLAKE3 of `bytes`.
+    pub hash: [u8; 32],
+    /// [`wire::encode_geometry`] of the triangles.
+    pub bytes: Vec<u8>,
+    /// Triangle count, the bound of valid primitive ids.
+    pub triangles: usize,
+}
+
+impl SceneBlob {
+    /// The blob of `tris`.
+    pub fn new(tris: &[[glam::Vec3; 3]]) -> SceneBlob {
+        let bytes = wire::encode_geometry(tris);
+        SceneBlob {
+            hash: *blake3::hash(&bytes).as_bytes(),
+            bytes,
+            triangles: tris.len(),
+        }
+    }
+}
+
+/// Hex of a hash, for messages.
+pub fn hex(hash: &[u8]) -> String {
+    hash.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// What a task asks for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    /// Closest hits.
+    Closest,
+    /// Occlusion.
+    Occlusion,
+}
+
+/// One task of a batch: consecutive clusters of the trace order.
+pub struct TaskSpec {
+    /// What is asked.
+    pub kind: Kind,
+    /// Traversal the worker uses.
+    pub traversal: pb::Traversal,
+    /// The rays, in trace order (kept to check results).
+    pub rays: Arc<Vec<Ray>>,
+    /// The rays encoded.
+    pub packed: Vec<u8>,
+    /// Sizes of the clusters, summing to the ray count.
+    pub cluster_sizes: Vec<u32>,
+}
+
+/// An accepted result.
+#[derive(Debug)]
+pub enum Outcome {
+    /// One hit per ray.
+    Closest(Vec<Hit>),
+    /// One flag per ray.
+    Occlusion(Vec<bool>),
+}
+
+/// An accepted result and the worker's counters.
+pub struct TaskOutput {
+    /// The results, in the task's ray order.
+    pub outcome: Outcome,
+    /// Work the worker did.
+    pub counters: TraceCounters,
+}
+
+/// Per-worker counters (in `--stats-json` under `farm.workers`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct WorkerStats {
+    /// The id the coordinator gave.
+    pub id: u32,
+    /// The name the worker gave.
+    pub name: String,
+    /// Its address.
+    pub peer: String,
+    /// Its tracing threads.
+    pub threads: u32,
+    /// Accepted tasks.
+    pub tasks: u64,
+    /// Rays of accepted tasks.
+    pub rays: u64,
+    /// gRPC message bytes sent to it (tasks).
+    pub bytes_out: u64,
+    /// gRPC message bytes received from it (results).
+    pub bytes_in: u64,
+    /// Seconds it spent tracing accepted tasks.
+    pub busy_s: f64,
+    /// Its leases that expired.
+    pub lease_expiries: u64,
+    /// Its results that failed the checks.
+    pub rejected: u64,
+    /// Tasks it reported it could not trace.
+    pub failed: u64,
+    /// Scene bytes it fetched for the job (0 when cached).
+    pub scene_bytes_fetched: u64,
+    /// Seconds from the job's start to its ready message.
+    pub ready_at_s: f64,
+    /// Whether it was blocklisted.
+    pub blocklisted: bool,
+    /// How it left: "connected", "left", "disconnected".
+    pub state: String,
+}
+
+/// Farm-wide counters (in `--stats-json` under `farm.totals`).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct FarmTotals {
+    /// Tasks created.
+    pub tasks: u64,
+    /// Dispatches (tasks plus retries).
+    pub dispatches: u64,
+    /// Tasks put back in the queue (expiry, disconnect, rejection, failure, blocklist).
+    pub requeued: u64,
+    /// Results dropped because their lease was not active.
+    pub late_or_duplicate: u64,
+    /// Results rejected by the checks.
+    pub rejected: u64,
+    /// Leases that expired.
+    pub lease_expiries: u64,
+    /// Rays in accepted results.
+    pub rays: u64,
+    /// gRPC message bytes of tasks sent (retries included).
+    pub bytes_out: u64,
+    /// gRPC message bytes of results received.
+    pub bytes_in: u64,
+    /// Scene bytes streamed to workers.
+    pub scene_bytes_sent: u64,
+    /// Seconds the coordinator spent packing rays into tasks.
+    pub encode_s: f64,
+    /// Seconds it spent checking and decoding results.
+    pub check_s: f64,
+    /// Seconds the render thread waited for batches.
+    pub wait_s: f64,
+    /// Task size in rays chosen for the last batch.
+    pub task_rays: u64,
+}
+
+/// The farm's part of `--stats-json`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct FarmStats {
+    /// Totals.
+    pub totals: FarmTotals,
+    /// Every worker that connected during the job.
+    pub workers: Vec<WorkerStats>,
+}
+
+struct Worker {
+    tx: UnboundedSender<Result<pb::CoordinatorMessage, tonic::Status>>,
+    ready: bool,
+    leaving: bool,
+    credits: u32,
+    failures: u32,
+    stats: WorkerStats,
+}
+
+impl Worker {
+    fn eligible(&self) -> bool {
+        self.ready && !self.leaving && !self.stats.blocklisted
+    }
+}
+
+struct Slot {
+    spec: TaskSpec,
+    attempt: u32,
+    output: Option<TaskOutput>,
+}
+
+struct Lease {
+    task: usize,
+    worker: u32,
+    deadline: Instant,
+}
+
+#[derive(Default)]
+struct State {
+    workers: BTreeMap<u32, Worker>,
+    departed: Vec<WorkerStats>,
+    next_worker: u32,
+    tasks: Vec<Slot>,
+    pending: VecDeque<usize>,
+    leases: HashMap<u64, Lease>,
+    next_lease: u64,
+    done: usize,
+    totals: FarmTotals,
+    /// Rays and seconds of accepted tasks: the per-thread trace rate.
+    traced: (u64, f64),
+    aborted: Option<String>,
+    blocklisted_names: std::collections::HashSet<String>,
+}
+
+/// The scheduler shared by the server's tasks and the render thread.
+pub struct Farm {
+    cfg: FarmConfig,
+    scene: SceneBlob,
+    bvh: Arc<Bvh>,
+    started: Instant,
+    state: Mutex<State>,
+    changed: Condvar,
+}
+
+impl Farm {
+    /// A farm for one job on `scene`, whose BVH (`bvh`, the coordinator's own) serves the
+    /// spot checks.
+    pub fn new(cfg: FarmConfig, scene: SceneBlob, bvh: Arc<Bvh>) -> Farm {
+        Farm {
+            cfg,
+            scene,
+            bvh,
+            started: Instant::now(),
+            state: Mutex::new(State::default()),
+            changed: Condvar::new(),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &FarmConfig {
+        &self.cfg
+    }
+
+    /// The job's scene.
+    pub fn scene(&self) -> &SceneBlob {
+        &self.scene
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic while holding the lock cannot leave the state half-updated in a way later
+        // calls rely on (every update is a few field writes), so poisoning is ignored.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Waits for a change (or `ms` milliseconds) with the lock released.
+    fn wait<'a>(&'a self, st: MutexGuard<'a, State>, ms: u64) -> MutexGuard<'a, State> {
+        self.changed
+            .wait_timeout(st, Duration::from_millis(ms))
+            .map(|(g, _)| g)
+            .unwrap_or_else(|p| p.into_inner().0)
+    }
+
+    /// A worker said hello: it gets an id, and tasks once ready; `None` if a worker of
+    /// that name was blocklisted in this job (reconnecting does not clear the blocklist).
+    pub fn register(
+        &self,
+        hello: &pb::Hello,
+        peer: String,
+        tx: UnboundedSender<Result<pb::CoordinatorMessage, tonic::Status>>,
+    ) -> Option<u32> {
+        let mut st = self.lock();
+        if st.blocklisted_names.contains(&hello.name) {
+            return None;
+        }
+        let id = st.next_worker;
+        st.next_worker += 1;
+        let stats = WorkerStats {
+            id,
+            name: hello.name.clone(),
+            peer,
+            threads: hello.threads,
+            state: "connected".into(),
+            ..WorkerStats::default()
+        };
+        tracing::info!(
+            "worker {id} ({}, {} threads, {}) connected",
+            stats.name,
+            stats.threads,
+            stats.peer
+        );
+        st.workers.insert(
+            id,
+            Worker {
+                tx,
+                ready: false,
+                leaving: false,
+                credits: 0,
+                failures: 0,
+                stats,
+            },
+        );
+        Some(id)
+    }
+
+    /// Scene bytes were streamed to a worker.
+    pub fn note_scene_sent(&self, bytes: u64) {
+        self.lock().totals.scene_bytes_sent += bytes;
+    }
+
+    /// A worker holds the scene and wants tasks.
+    pub fn on_ready(&self, id: u32, ready: &pb::Ready) {
+        let mut st = self.lock();
+        let at = self.started.elapsed().as_secs_f64();
+        if let Some(w) = st.workers.get_mut(&id) {
+            w.ready = true;
+            w.credits = ready.credits.clamp(1, 256);
+            w.stats.scene_bytes_fetched = ready.scene_bytes_fetched;
+            w.stats.ready_at_s = at;
+            tracing::info!(
+                "worker {id} ready with {} credits (fetched {} scene bytes, BVH {:.2} s)",
+                w.credits,
+                ready.scene_bytes_fetched,
+                ready.bvh_build_s
+            );
+        }
+        self.dispatch(&mut st);
+        self.changed.notify_all();
+    }
+
+    /// A worker is stopping: no more tasks for it.
+    pub fn on_leaving(&self, id: u32) {
+        let mut st = self.lock();
+        if let Some(w) = st.workers.get_mut(&id) {
+            w.leaving = true;
+            tracing::info!("worker {id} is leaving");
+        }
+        self.changed.notify_all();
+    }
+
+    /// A worker's stream ended: its leases go back to the queue.
+    pub fn on_disconnect(&self, id: u32, how: &str) {
+        let mut st = self.lock();
+        let Some(mut w) = st.workers.remove(&id) else {
+            return;
+        };
+        let lost: Vec<u64> = st
+            .leases
+            .iter()
+            .filter(|(_, l)| l.worker == id)
+            .map(|(&k, _)| k)
+            .collect();
+        for lease in &lost {
+            if let Some(l) = st.leases.remove(lease) {
+                requeue(&mut st, l.task);
+            }
+        }
+        tracing::info!("worker {id} {how}; {} of its tasks re-queued", lost.len());
+        w.stats.state = how.into();
+        st.departed.push(w.stats);
+        self.dispatch(&mut st);
+        self.changed.notify_all();
+    }
+
+    /// A worker could not trace a task.
+    pub fn on_failed(&self, id: u32, failed: &pb::TaskFailed) {
+        let mut st = self.lock();
+        tracing::warn!(
+            "worker {id} failed lease {}: {}",
+            failed.lease,
+            failed.reason
+        );
+        if let Some(w) = st.workers.get_mut(&id) {
+            w.credits += 1;
+            w.stats.failed += 1;
+        }
+        if st.leases.get(&failed.lease).is_some_and(|l| l.worker == id)
+            && let Some(l) = st.leases.remove(&failed.lease)
+        {
+            requeue(&mut st, l.task);
+        }
+        self.note_failure(&mut st, id);
+        self.dispatch(&mut st);
+    }
+
+    /// A worker returned a result: checked outside the lock, then accepted or rejected.
+    pub fn on_result(&self, id: u32, result: pb::TaskResult) {
+        let bytes_in = prost::Message::encoded_len(&result) as u64;
+        let target = {
+            let mut st = self.lock();
+            st.totals.bytes_in += bytes_in;
+            if let Some(w) = st.workers.get_mut(&id) {
+                w.stats.bytes_in += bytes_in;
+            }
+            match st.leases.get(&result.lease) {
+                Some(l) if l.worker == id => {
+                    let spec = &st.tasks[l.task].spec;
+                    Some((spec.kind, spec.rays.clone()))
+                }
+                _ => None,
+            }
+        };
+        let checked = target.map(|(kind, rays)| {
+            let t = Instant::now();
+            let checked = self.check(kind, &rays, &result.hits, result.lease);
+            (checked, t.elapsed().as_secs_f64())
+        });
+        let mut st = self.lock();
+        if let Some(w) = st.workers.get_mut(&id) {
+            w.credits += 1;
+        }
+        let lease = match checked {
+            Some(_) => st.leases.remove(&result.lease),
+            None => None,
+        };
+        match (lease, checked) {
+            (Some(lease), Some((Ok(outcome), check_s))) => {
+                let counters = result.counters.map(counters_from).unwrap_or_default();
+                let rays = st.tasks[lease.task].spec.rays.len() as u64;
+                st.totals.check_s += check_s;
+                st.totals.rays += rays;
+                st.traced.0 += rays;
+                st.traced.1 += result.trace_s.max(0.0);
+                if let Some(w) = st.workers.get_mut(&id) {
+                    w.stats.tasks += 1;
+                    w.stats.rays += rays;
+                    w.stats.busy_s += result.trace_s.max(0.0);
+                }
+                st.tasks[lease.task].output = Some(TaskOutput { outcome, counters });
+                st.done += 1;
+                self.changed.notify_all();
+            }
+            (Some(lease), Some((Err(why), _))) => {
+                tracing::warn!(
+                    "worker {id}: result of lease {} rejected: {why}",
+                    result.lease
+                );
+                st.totals.rejected += 1;
+                if let Some(w) = st.workers.get_mut(&id) {
+                    w.stats.rejected += 1;
+                }
+                requeue(&mut st, lease.task);
+                self.note_failure(&mut st, id);
+            }
+            _ => st.totals.late_or_duplicate += 1,
+        }
+        self.dispatch(&mut st);
+    }
+
+    /// Checks a result against its task's rays: the wire checks, then `spot_checks` rays
+    /// re-traced here and compared bit for bit.
+    fn check(&self, kind: Kind, rays: &[Ray], bytes: &[u8], lease: u64) -> Result<Outcome, String> {
+        let spots: Vec<usize> = if rays.is_empty() {
+            Vec::new()
+        } else {
+            let n = rays.len() as u64;
+            (0..self.cfg.spot_checks as u64)
+                .map(|k| {
+                    (lease
+                        .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+                        .wrapping_add(k * 7919)
+                        % n) as usize
+                })
+                .collect()
+        };
+        let mut c = TraceCounters::default();
+        match kind {
+            Kind::Closest => {
+                let hits = wire::decode_hits(bytes).map_err(|e| e.to_string())?;
+                wire::check_hits(&hits, rays, self.scene.triangles).map_err(|e| e.to_string())?;
+                for i in spots {
+                    let want = self.bvh.closest(&rays[i], &mut c);
+                    if !same_hit(&want, &hits[i]) {
+                        return Err(format!(
+                            "spot check of ray {i}: got {:?}, expected {want:?}",
+                            hits[i]
+                        ));
+                    }
+                }
+                Ok(Outcome::Closest(hits))
+            }
+            Kind::Occlusion => {
+                let blocked =
+                    wire::decode_occlusion(bytes, rays.len()).map_err(|e| e.to_string())?;
+                for i in spots {
+                    if self.bvh.occluded(&rays[i], &mut c) != blocked[i] {
+                        return Err(format!("spot check of shadow ray {i} disagrees"));
+                    }
+                }
+                Ok(Outcome::Occlusion(blocked))
+            }
+        }
+    }
+
+    /// Expires the leases past their deadline; called periodically by the server.
+    pub fn expire_leases(&self, now: Instant) {
+        let mut st = self.lock();
+        let expired: Vec<u64> = st
+            .leases
+            .iter()
+            .filter(|(_, l)| l.deadline <= now)
+            .map(|(&k, _)| k)
+            .collect();
+        for lease in expired {
+            let Some(l) = st.leases.remove(&lease) else {
+                continue;
+            };
+            tracing::warn!(
+                "lease {lease} of worker {} expired after {:?}; task re-queued",
+                l.worker,
+                self.cfg.lease_timeout
+            );
+            st.totals.lease_expiries += 1;
+            if let Some(w) = st.workers.get_mut(&l.worker) {
+                w.stats.lease_expiries += 1;
+            }
+            requeue(&mut st, l.task);
+            self.note_failure(&mut st, l.worker);
+        }
+        self.dispatch(&mut st);
+    }
+
+    fn note_failure(&self, st: &mut State, id: u32) {
+        let Some(w) = st.workers.get_mut(&id) else {
+            return;
+        };
+        w.failures += 1;
+        if w.failures < self.cfg.max_failures || w.stats.blocklisted {
+            return;
+        }
+        w.stats.blocklisted = true;
+        let name = w.stats.name.clone();
+        let reason = format!("blocklisted for this job after {} failed tasks", w.failures);
+        tracing::warn!("worker {id} ({name}) {reason}");
+        st.blocklisted_names.insert(name);
+        let _ = w.tx.send(Ok(pb::CoordinatorMessage {
+            msg: Some(Out::Goodbye(pb::Goodbye { reason })),
+        }));
+        let held: Vec<u64> = st
+            .leases
+            .iter()
+            .filter(|(_, l)| l.worker == id)
+            .map(|(&k, _)| k)
+            .collect();
+        for lease in held {
+            if let Some(l) = st.leases.remove(&lease) {
+                requeue(st, l.task);
+            }
+        }
+        self.changed.notify_all();
+    }
+
+    /// Sends queued tasks to workers with credits, one at a time round the workers.
+    fn dispatch(&self, st: &mut State) {
+        let now = Instant::now();
+        while !st.pending.is_empty() {
+            let eligible: Vec<u32> = st
+                .workers
+                .iter()
+                .filter(|(_, w)| w.eligible() && w.credits > 0)
+                .map(|(&id, _)| id)
+                .collect();
+            if eligible.is_empty() {
+                return;
+            }
+            for id in eligible {
+                let Some(task) = st.pending.pop_front() else {
+                    return;
+                };
+                let lease = st.next_lease;
+                st.next_lease += 1;
+                let slot = &st.tasks[task];
+                let msg = pb::Task {
+                    lease,
+                    attempt: slot.attempt,
+                    scene_hash: self.scene.hash.to_vec(),
+                    kind: match slot.spec.kind {
+                        Kind::Closest => pb::RayKind::Closest,
+                        Kind::Occlusion => pb::RayKind::Occlusion,
+                    } as i32,
+                    traversal: slot.spec.traversal as i32,
+                    rays: slot.spec.packed.clone(),
+                    cluster_sizes: slot.spec.cluster_sizes.clone(),
+                };
+                let bytes = prost::Message::encoded_len(&msg) as u64;
+                let Some(w) = st.workers.get_mut(&id) else {
+                    st.pending.push_front(task);
+                    continue;
+                };
+                let sent = w.tx.send(Ok(pb::CoordinatorMessage {
+                    msg: Some(Out::Task(msg)),
+                }));
+                if sent.is_err() {
+                    // The stream is gone; its reader reports the disconnect.
+                    w.ready = false;
+                    st.pending.push_front(task);
+                    continue;
+                }
+                w.credits -= 1;
+                w.stats.bytes_out += bytes;
+                st.totals.bytes_out += bytes;
+                st.totals.dispatches += 1;
+                st.leases.insert(
+                    lease,
+                    Lease {
+                        task,
+                        worker: id,
+                        deadline: now + self.cfg.lease_timeout,
+                    },
+                );
+            }
+        }
+    }
+
+    /// Waits until `min` workers are ready, failing after the worker timeout.
+    pub fn wait_for_workers(&self, min: usize) -> Result<(), TraceError> {
+        let start = Instant::now();
+        let mut last_log = Instant::now();
+        let mut st = self.lock();
+        loop {
+            if let Some(why) = &st.aborted {
+                return Err(TraceError(why.clone()));
+            }
+            let ready = st.workers.values().filter(|w| w.eligible()).count();
+            if ready >= min {
+                return Ok(());
+            }
+            if start.elapsed() >= self.cfg.worker_timeout {
+                return Err(TraceError(format!(
+                    "{ready} of the {min} workers needed were ready after {:?}",
+                    self.cfg.worker_timeout
+                )));
+            }
+            if last_log.elapsed() >= Duration::from_secs(5) {
+                tracing::warn!("waiting for workers: {ready} of {min} ready");
+                last_log = Instant::now();
+            }
+            st = self.wait(st, 200);
+        }
+    }
+
+    /// Rays per task for a batch of `batch_rays`: enough for `target_task_s` of tracing at
+    /// the measured per-thread rate, few enough that every worker thread gets about three
+    /// tasks, and within the message limit.
+    pub fn task_rays(&self, batch_rays: usize) -> usize {
+        let st = self.lock();
+        let threads: usize = st
+            .workers
+            .values()
+            .filter(|w| w.eligible())
+            .map(|w| w.stats.threads.max(1) as usize)
+            .sum::<usize>()
+            .max(1);
+        let by_rate = if st.traced.1 > 0.0 {
+            (st.traced.0 as f64 / st.traced.1 * self.cfg.target_task_s) as usize
+        } else {
+            8192
+        };
+        let by_balance = batch_rays.div_ceil(3 * threads);
+        let by_message = (self.cfg.max_message_bytes.saturating_sub(4096)) / wire::RAY_BYTES;
+        by_rate
+            .min(by_balance)
+            .clamp(256, self.cfg.max_task_rays.max(256))
+            .min(by_message.max(1))
+    }
+
+    /// Runs one batch to completion: every task gets exactly one accepted result, returned
+    /// in task order.
+    pub fn run_batch(&self, tasks: Vec<TaskSpec>) -> Result<Vec<TaskOutput>, TraceError> {
+        let n = tasks.len();
+        let start = Instant::now();
+        let mut st = self.lock();
+        st.totals.tasks += n as u64;
+        st.tasks = tasks
+            .into_iter()
+            .map(|spec| Slot {
+                spec,
+                attempt: 0,
+                output: None,
+            })
+            .collect();
+        st.pending = (0..n).collect();
+        st.leases.clear();
+        st.done = 0;
+        self.dispatch(&mut st);
+        let mut idle_since: Option<Instant> = None;
+        let mut last_log = Instant::now();
+        loop {
+            if st.done == n {
+                break;
+            }
+            if let Some(why) = &st.aborted {
+                return Err(TraceError(why.clone()));
+            }
+            let eligible = st.workers.values().any(Worker::eligible);
+            let working = !st.leases.is_empty();
+            if eligible || working {
+                idle_since = None;
+            } else {
+                let since = *idle_since.get_or_insert_with(Instant::now);
+                let connected = st.workers.len();
+                let blocked = st.workers.values().filter(|w| w.stats.blocklisted).count();
+                let why = format!(
+                    "no worker can take the {} queued tasks: {connected} connected, {blocked} blocklisted, {} leaving",
+                    st.pending.len(),
+                    st.workers.values().filter(|w| w.leaving).count()
+                );
+                if since.elapsed() >= self.cfg.worker_timeout {
+                    st.tasks.clear();
+                    st.pending.clear();
+                    return Err(TraceError(format!(
+                        "{why}, for {:?} (--worker-timeout)",
+                        self.cfg.worker_timeout
+                    )));
+                }
+                if last_log.elapsed() >= Duration::from_secs(5) {
+                    tracing::warn!("waiting: {why}");
+                    last_log = Instant::now();
+                }
+            }
+            st = self.wait(st, 200);
+        }
+        let outputs = std::mem::take(&mut st.tasks)
+            .into_iter()
+            .map(|s| s.output)
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| TraceError("a task finished without a result".into()));
+        st.totals.wait_s += start.elapsed().as_secs_f64();
+        outputs
+    }
+
+    /// Adds coordinator-side packing time to the totals.
+    pub fn note_encode(&self, seconds: f64, task_rays: usize) {
+        let mut st = self.lock();
+        st.totals.encode_s += seconds;
+        st.totals.task_rays = task_rays as u64;
+    }
+
+    /// Makes every wait fail with `why` (Ctrl-C, server failure).
+    pub fn abort(&self, why: &str) {
+        self.lock().aborted = Some(why.into());
+        self.changed.notify_all();
+    }
+
+    /// Tells every worker the job is over.
+    pub fn finish(&self, reason: &str) {
+        let st = self.lock();
+        for w in st.workers.values() {
+            let _ = w.tx.send(Ok(pb::CoordinatorMessage {
+                msg: Some(Out::Goodbye(pb::Goodbye {
+                    reason: reason.into(),
+                })),
+            }));
+        }
+    }
+
+    /// Waits up to `limit` for the workers told goodbye to close their streams.
+    pub fn wait_for_departures(&self, limit: Duration) {
+        let start = Instant::now();
+        let mut st = self.lock();
+        while !st.workers.is_empty() && start.elapsed() < limit {
+            st = self.wait(st, 50);
+        }
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> FarmStats {
+        let st = self.lock();
+        let mut workers: Vec<WorkerStats> = st.departed.clone();
+        workers.extend(st.workers.values().map(|w| w.stats.clone()));
+        workers.sort_by_key(|w| w.id);
+        FarmStats {
+            totals: st.totals.clone(),
+            workers,
+        }
+    }
+}
+
+fn requeue(st: &mut State, task: usize) {
+    if let Some(slot) = st.tasks.get_mut(task)
+        && slot.output.is_none()
+    {
+        slot.attempt += 1;
+        st.pending.push_front(task);
+        st.totals.requeued += 1;
+    }
+}
+
+fn same_hit(a: &Hit, b: &Hit) -> bool {
+    a.prim == b.prim
+        && a.t.to_bits() == b.t.to_bits()
+        && a.u.to_bits() == b.u.to_bits()
+        && a.v.to_bits() == b.v.to_bits()
+}
+
+fn counters_from(c: pb::Counters) -> TraceCounters {
+    TraceCounters {
+        rays: c.rays,
+        node_tests: c.node_tests,
+        tri_tests: c.tri_tests,
+        node_fetches: c.node_fetches,
+    }
+}
