@@ -2,6 +2,7 @@
 
 mod bad_input;
 mod bundled_scene;
+mod farm;
 mod furnace;
 mod identity;
 mod lights;

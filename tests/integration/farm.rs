@@ -1,0 +1,421 @@
+//! The farm as real processes on 127.0.0.1: a coordinator (`clustrace render --listen` or
+//! `--workers N`) and `clustrace-worker` processes. Every image must be the in-process one,
+//! bit for bit, whatever the workers do: join late, get killed, leave, lie, stall. Waits are
+//! bounded and driven by the processes' log lines, never by sleeps.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use clustrace_tests::{binary, repo_root};
+
+/// Longest wait for any one log line.
+const WAIT: Duration = Duration::from_secs(120);
+
+/// A child process whose stderr lines are collected; killed on drop.
+struct Proc {
+    child: Child,
+    lines: Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl Proc {
+    fn spawn(cmd: &mut Command) -> Proc {
+        let mut child = cmd
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn");
+        let stderr = child.stderr.take().expect("stderr");
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Proc {
+            child,
+            lines,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Waits for a line containing `needle`; returns it.
+    fn wait_for(&mut self, needle: &str) -> String {
+        let deadline = Instant::now() + WAIT;
+        while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(_) => break,
+            }
+        }
+        panic!(
+            "no line with '{needle}' within {WAIT:?}; seen:\n{}",
+            self.seen.join("\n")
+        );
+    }
+
+    /// Waits for the exit (bounded); returns the status and every stderr line.
+    fn finish(&mut self) -> (std::process::ExitStatus, String) {
+        let deadline = Instant::now() + WAIT;
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                break s;
+            }
+            match self.lines.recv_timeout(Duration::from_millis(50)) {
+                Ok(line) => self.seen.push(line),
+                Err(_) => {
+                    assert!(
+                        Instant::now() < deadline,
+                        "process did not exit:\n{}",
+                        self.seen.join("\n")
+                    );
+                }
+            }
+        };
+        // The reader thread ends at EOF.
+        while let Ok(line) = self.lines.recv_timeout(Duration::from_secs(5)) {
+            self.seen.push(line);
+        }
+        (status, self.seen.join("\n"))
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .arg(format!("-{sig}"))
+            .arg(self.child.id().to_string())
+            .status()
+            .expect("kill")
+            .success();
+        assert!(ok, "kill -{sig} failed");
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A folder for one test's outputs.
+struct Dir(PathBuf);
+
+impl Dir {
+    fn new(name: &str) -> Dir {
+        let d = std::env::temp_dir().join(format!("clustrace-farm-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).expect("dir");
+        Dir(d)
+    }
+
+    fn path(&self, name: &str) -> PathBuf {
+        self.0.join(name)
+    }
+}
+
+impl Drop for Dir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn scene() -> PathBuf {
+    repo_root().join("scenes/cornell-box.gltf")
+}
+
+/// `clustrace render` of the bundled scene to `out` with `image` settings and `extra`.
+fn render_cmd(out: &Path, image: &[&str], extra: &[&str]) -> Command {
+    let mut c = Command::new(binary("clustrace"));
+    c.arg("render")
+        .arg(scene())
+        .arg("-o")
+        .arg(out)
+        .args(image)
+        .args(extra)
+        .env_remove("CLUSTRACE_TOKEN")
+        .env("RUST_LOG", "info");
+    c
+}
+
+/// Renders in process (the reference).
+fn reference(dir: &Dir, image: &[&str]) -> Vec<u8> {
+    let out = dir.path("reference.exr");
+    let status = render_cmd(&out, image, &["--threads", "2"])
+        .stderr(Stdio::null())
+        .status()
+        .expect("render");
+    assert!(status.success());
+    std::fs::read(out).expect("reference image")
+}
+
+/// A coordinator serving on an ephemeral port; returns it and its URL.
+fn coordinator(out: &Path, stats: &Path, image: &[&str], extra: &[&str]) -> (Proc, String) {
+    let mut args = vec!["--listen", "127.0.0.1:0", "--stats-json"];
+    let stats = stats.to_str().expect("utf-8 path");
+    args.push(stats);
+    args.extend_from_slice(extra);
+    let mut p = Proc::spawn(&mut render_cmd(out, image, &args));
+    let line = p.wait_for("listening on ");
+    let addr = line.rsplit(' ').next().expect("address").to_string();
+    (p, format!("http://{addr}"))
+}
+
+fn worker(url: &str, name: &str, extra: &[&str]) -> Proc {
+    Proc::spawn(
+        Command::new(binary("clustrace-worker"))
+            .args([
+                "--coordinator",
+                url,
+                "--threads",
+                "1",
+                "--name",
+                name,
+                "--once",
+            ])
+            .args(["--connect-timeout", "60"])
+            .args(extra)
+            .env_remove("CLUSTRACE_TOKEN")
+            .env("RUST_LOG", "info"),
+    )
+}
+
+fn farm_stats(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("stats");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    v["farm"].clone()
+}
+
+fn worker_named<'a>(farm: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    farm["workers"]
+        .as_array()
+        .expect("workers")
+        .iter()
+        .find(|w| w["name"] == name)
+        .unwrap_or_else(|| panic!("no worker {name} in {farm}"))
+}
+
+/// Asserts the coordinator succeeded and wrote the reference image.
+fn assert_same_image(coord: &mut Proc, out: &Path, want: &[u8]) {
+    let (status, log) = coord.finish();
+    assert!(status.success(), "coordinator failed:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    let got = std::fs::read(out).expect("farm image");
+    assert!(
+        got == want,
+        "the farm's image differs from the in-process one:\n{log}"
+    );
+}
+
+const SMALL: &[&str] = &[
+    "--width",
+    "40",
+    "--height",
+    "32",
+    "--spp",
+    "4",
+    "--max-depth",
+    "5",
+];
+/// Many small passes, so a render lasts long enough for workers to come and go in it.
+const LONG: &[&str] = &[
+    "--width",
+    "48",
+    "--height",
+    "48",
+    "--spp",
+    "48",
+    "--max-depth",
+    "5",
+    "--paths-in-flight",
+    "2304",
+];
+
+#[test]
+fn one_two_and_three_local_workers_render_the_in_process_image() {
+    let dir = Dir::new("local");
+    let want = reference(&dir, SMALL);
+    for n in ["1", "2", "3"] {
+        let out = dir.path(&format!("farm-{n}.exr"));
+        let stats = dir.path(&format!("farm-{n}.json"));
+        let stats_arg = stats.to_str().expect("utf-8");
+        let mut p = Proc::spawn(&mut render_cmd(
+            &out,
+            SMALL,
+            &[
+                "--workers",
+                n,
+                "--worker-threads",
+                "1",
+                "--stats-json",
+                stats_arg,
+            ],
+        ));
+        assert_same_image(&mut p, &out, &want);
+        let farm = farm_stats(&stats);
+        let workers = farm["workers"].as_array().expect("workers");
+        assert_eq!(workers.len().to_string(), n, "{farm}");
+        for w in workers {
+            assert!(w["tasks"].as_u64() > Some(0), "an idle worker: {farm}");
+            assert_eq!(w["state"], "left", "{farm}");
+        }
+        assert_eq!(farm["totals"]["rejected"], 0);
+    }
+}
+
+#[test]
+fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
+    let dir = Dir::new("remote");
+    let want = reference(&dir, SMALL);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(
+        &out,
+        &stats,
+        SMALL,
+        &["--min-workers", "2", "--token", "s3cret"],
+    );
+    let mut intruder = worker(&url, "intruder", &["--token", "guess"]);
+    let (status, log) = intruder.finish();
+    assert_eq!(
+        status.code(),
+        Some(2),
+        "a wrong token must be refused for good:\n{log}"
+    );
+    assert!(log.contains("Unauthenticated"), "{log}");
+    coord.wait_for("refused a call from 127.0.0.1");
+    let mut a = worker(&url, "a", &["--token", "s3cret"]);
+    let mut b = worker(&url, "b", &["--token", "s3cret"]);
+    assert_same_image(&mut coord, &out, &want);
+    for w in [&mut a, &mut b] {
+        let (status, log) = w.finish();
+        assert!(status.success(), "{log}");
+        assert!(log.contains("left cleanly"), "{log}");
+    }
+    let farm = farm_stats(&stats);
+    let names: Vec<&str> = farm["workers"]
+        .as_array()
+        .expect("workers")
+        .iter()
+        .filter_map(|w| w["name"].as_str())
+        .collect();
+    assert_eq!(names.len(), 2, "only the two good workers joined: {farm}");
+    assert!(!names.contains(&"intruder"));
+    // Round trip on the wire: 28-byte rays out, at most 16-byte results back, plus framing.
+    let t = &farm["totals"];
+    let per_ray = (t["bytes_out"].as_f64().expect("out") + t["bytes_in"].as_f64().expect("in"))
+        / t["rays"].as_f64().expect("rays");
+    assert!(per_ray <= 48.0, "{per_ray} wire bytes per ray");
+}
+
+#[test]
+fn a_worker_killed_mid_render_loses_no_work() {
+    let dir = Dir::new("kill");
+    let want = reference(&dir, LONG);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(&out, &stats, LONG, &["--min-workers", "2"]);
+    let mut victim = worker(&url, "victim", &[]);
+    let _survivor = worker(&url, "survivor", &[]);
+    coord.wait_for("pass 2/");
+    victim.child.kill().expect("SIGKILL");
+    coord.wait_for(" disconnected;");
+    assert_same_image(&mut coord, &out, &want);
+    let farm = farm_stats(&stats);
+    // Killed while it was part of the job, not after the goodbye.
+    assert_eq!(
+        worker_named(&farm, "victim")["state"],
+        "disconnected",
+        "{farm}"
+    );
+    assert!(worker_named(&farm, "survivor")["tasks"].as_u64() > Some(0));
+}
+
+#[test]
+fn a_late_worker_gets_tasks_and_a_stopped_worker_leaves_cleanly() {
+    let dir = Dir::new("late");
+    let want = reference(&dir, LONG);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(&out, &stats, LONG, &["--min-workers", "1"]);
+    let mut first = worker(&url, "first", &[]);
+    coord.wait_for("pass 2/");
+    let mut late = worker(&url, "late", &[]);
+    coord.wait_for("worker 1 ready");
+    first.signal("TERM");
+    let (status, log) = first.finish();
+    assert!(status.success(), "SIGTERM must drain and exit 0:\n{log}");
+    assert!(log.contains("left cleanly"), "{log}");
+    assert_same_image(&mut coord, &out, &want);
+    let (status, log) = late.finish();
+    assert!(status.success(), "{log}");
+    let farm = farm_stats(&stats);
+    assert_eq!(worker_named(&farm, "first")["state"], "left", "{farm}");
+    assert!(
+        worker_named(&farm, "late")["tasks"].as_u64() > Some(0),
+        "{farm}"
+    );
+    assert!(
+        worker_named(&farm, "late")["ready_at_s"].as_f64()
+            > worker_named(&farm, "first")["ready_at_s"].as_f64()
+    );
+}
+
+#[test]
+fn corrupt_results_are_rejected_and_the_liar_is_blocklisted() {
+    let dir = Dir::new("corrupt");
+    let want = reference(&dir, SMALL);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(&out, &stats, SMALL, &["--min-workers", "2"]);
+    let _liar = worker(&url, "liar", &["--fault", "corrupt"]);
+    let _honest = worker(&url, "honest", &[]);
+    assert_same_image(&mut coord, &out, &want);
+    let farm = farm_stats(&stats);
+    let liar = worker_named(&farm, "liar");
+    assert!(liar["rejected"].as_u64() >= Some(1), "{farm}");
+    assert_eq!(liar["tasks"], 0, "no corrupt result accepted: {farm}");
+    assert_eq!(liar["blocklisted"], true, "{farm}");
+    assert!(farm["totals"]["requeued"].as_u64() >= liar["rejected"].as_u64());
+}
+
+#[test]
+fn a_stalled_worker_loses_its_leases_to_the_others() {
+    let dir = Dir::new("stall");
+    let want = reference(&dir, SMALL);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(
+        &out,
+        &stats,
+        SMALL,
+        &["--min-workers", "2", "--lease-timeout", "0.3"],
+    );
+    let _staller = worker(&url, "staller", &["--fault", "stall", "--credits", "1"]);
+    let _honest = worker(&url, "honest", &[]);
+    assert_same_image(&mut coord, &out, &want);
+    let farm = farm_stats(&stats);
+    let staller = worker_named(&farm, "staller");
+    assert!(staller["lease_expiries"].as_u64() >= Some(1), "{farm}");
+    assert_eq!(staller["tasks"], 0, "{farm}");
+}
+
+#[test]
+fn no_worker_left_fails_cleanly_after_the_timeout() {
+    let dir = Dir::new("timeout");
+    let out = dir.path("farm.exr");
+    let mut coord = Proc::spawn(&mut render_cmd(
+        &out,
+        SMALL,
+        &["--listen", "127.0.0.1:0", "--worker-timeout", "0.5"],
+    ));
+    let (status, log) = coord.finish();
+    assert!(!status.success());
+    assert!(log.contains("workers needed were ready"), "{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    assert!(!out.exists(), "no image from a failed render");
+}
