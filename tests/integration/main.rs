@@ -3,6 +3,7 @@
 mod bad_input;
 mod bundled_scene;
 mod farm;
+mod farm_protocol;
 mod furnace;
 mod identity;
 mod lights;
