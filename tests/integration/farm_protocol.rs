@@ -127,13 +127,12 @@ fn refusals_name_what_is_wrong() {
             scene_hash: s.farm.scene().hash.to_vec(),
         };
         let mut anonymous = client(&s.url, None, 1 << 20).await;
-        let e = anonymous.fetch_scene(req()).await.err().expect("refused");
+        let e = anonymous.fetch_scene(req()).await.expect_err("refused");
         assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
         let mut wrong = client(&s.url, Some("nope"), 1 << 20).await;
         let e = open(&mut wrong, hello(pb::PROTOCOL_VERSION, "w"))
             .await
-            .err()
-            .expect("refused");
+            .expect_err("refused");
         assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
 
         let mut c = client(&s.url, Some(TOKEN), 1 << 20).await;
@@ -142,22 +141,19 @@ fn refusals_name_what_is_wrong() {
                 scene_hash: vec![0xab; 32],
             })
             .await
-            .err()
-            .expect("unknown hash");
+            .expect_err("unknown hash");
         assert_eq!(e.code(), Code::NotFound);
         assert!(e.message().contains(&"ab".repeat(32)), "{}", e.message());
 
         let e = open(&mut c, hello(99, "old"))
             .await
-            .err()
-            .expect("old version");
+            .expect_err("old version");
         assert_eq!(e.code(), Code::FailedPrecondition);
         assert!(e.message().contains("version 99"), "{}", e.message());
 
         let e = open(&mut c, msg(Out::Leaving(pb::Leaving {})))
             .await
-            .err()
-            .expect("no hello");
+            .expect_err("no hello");
         assert_eq!(e.code(), Code::InvalidArgument);
         assert!(e.message().contains("hello"), "{}", e.message());
 
