@@ -16,3 +16,9 @@ pub const SCENE_CHUNK_BYTES: usize = 1 << 20;
 
 /// Metadata key of the shared token (`Bearer <token>`).
 pub const AUTH_HEADER: &str = "authorization";
+
+/// HTTP/2 stream flow-control window of both sides (a few tasks in flight).
+pub const STREAM_WINDOW_BYTES: u32 = 8 << 20;
+
+/// HTTP/2 connection flow-control window of both sides.
+pub const CONNECTION_WINDOW_BYTES: u32 = 32 << 20;

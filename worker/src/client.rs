@@ -176,7 +176,9 @@ fn endpoint(cfg: &WorkerConfig) -> Result<Endpoint, WorkerError> {
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(5))
-        .keep_alive_timeout(Duration::from_secs(10));
+        .keep_alive_timeout(Duration::from_secs(10))
+        .initial_stream_window_size(Some(pb::STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(pb::CONNECTION_WINDOW_BYTES));
     if let Some((ca, domain)) = &cfg.tls {
         let mut tls = tonic::transport::ClientTlsConfig::new()
             .ca_certificate(tonic::transport::Certificate::from_pem(ca));

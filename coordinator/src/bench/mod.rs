@@ -15,6 +15,7 @@
 //! and the largest real model of `--shared` (MetalRoughSpheresNoTextures, 1 M triangles)
 //! when it is there.
 
+pub mod farm;
 mod layouts;
 
 /// The largest real model of ../shared/scenes (1 M triangles, 98 instanced spheres).
@@ -74,6 +75,10 @@ pub struct BenchArgs {
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
+    /// Instead: in process against a local farm of 1 and 2 worker processes (farm.json,
+    /// farm.md); needs clustrace-worker built beside clustrace.
+    #[arg(long)]
+    pub farm: bool,
 }
 
 /// One mode on one scene.
@@ -352,6 +357,9 @@ fn markdown(report: &BenchReport) -> String {
 
 /// Runs the benchmark.
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.farm {
+        return farm::run(args);
+    }
     let pool = crate::cli::thread_pool(args.threads)?;
     let size = args.size.unwrap_or(if args.quick { 96 } else { 512 });
     let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });

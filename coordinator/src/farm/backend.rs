@@ -34,12 +34,12 @@ impl RemoteBackend {
         mut write: impl FnMut(usize, Outcome) -> Result<(), TraceError>,
     ) -> Result<TraceCounters, TraceError> {
         let t = Instant::now();
-        let task_rays = self.farm.task_rays(order.len());
+        let plan = self.farm.task_plan();
         let traversal = match traversal {
             Traversal::PerRay => pb::Traversal::PerRay,
             Traversal::Stream => pb::Traversal::Stream,
         };
-        let tasks: Vec<TaskSpec> = cut_tasks(clusters, task_rays)
+        let tasks: Vec<TaskSpec> = cut_tasks(clusters, |remaining| plan.next(remaining))
             .into_iter()
             .map(|sizes| {
                 let start = sizes.0 as usize;
@@ -57,7 +57,7 @@ impl RemoteBackend {
                 }
             })
             .collect();
-        self.farm.note_encode(t.elapsed().as_secs_f64(), task_rays);
+        self.farm.note_encode(t.elapsed().as_secs_f64(), plan);
         let mut counters = TraceCounters::default();
         let mut at = 0;
         for output in self.farm.run_batch(tasks)? {
@@ -73,10 +73,15 @@ impl RemoteBackend {
     }
 }
 
-/// Groups consecutive clusters into tasks of at most `task_rays` rays, splitting larger
-/// clusters; returns each task's first position in the order and its cluster sizes.
-pub fn cut_tasks(clusters: &[Cluster], task_rays: usize) -> Vec<(u32, Vec<u32>)> {
-    let cap = task_rays.max(1) as u32;
+/// Groups consecutive clusters into tasks, splitting clusters where a task is full; a task
+/// holds `size(rays not yet in a task)` rays. Returns each task's first position in the
+/// order and its cluster sizes.
+pub fn cut_tasks(
+    clusters: &[Cluster],
+    mut size: impl FnMut(usize) -> usize,
+) -> Vec<(u32, Vec<u32>)> {
+    let mut remaining: usize = clusters.iter().map(|c| c.len as usize).sum();
+    let mut cap = size(remaining).max(1) as u32;
     let mut tasks = Vec::new();
     let (mut first, mut sizes, mut total) = (0u32, Vec::new(), 0u32);
     for c in clusters {
@@ -92,7 +97,9 @@ pub fn cut_tasks(clusters: &[Cluster], task_rays: usize) -> Vec<(u32, Vec<u32>)>
             left -= take;
             if total == cap {
                 tasks.push((first, std::mem::take(&mut sizes)));
+                remaining -= total as usize;
                 total = 0;
+                cap = size(remaining).max(1) as u32;
             }
         }
     }
@@ -175,7 +182,7 @@ mod tests {
             Cluster { start: 3, len: 10 },
             Cluster { start: 13, len: 1 },
         ];
-        let tasks = cut_tasks(&clusters, 4);
+        let tasks = cut_tasks(&clusters, |_| 4);
         assert_eq!(
             tasks,
             vec![
@@ -185,7 +192,19 @@ mod tests {
                 (12, vec![1, 1])
             ]
         );
-        assert_eq!(cut_tasks(&clusters, 100), vec![(0, vec![3, 10, 1])]);
-        assert!(cut_tasks(&[], 4).is_empty());
+        assert_eq!(cut_tasks(&clusters, |_| 100), vec![(0, vec![3, 10, 1])]);
+        assert!(cut_tasks(&[], |_| 4).is_empty());
+        // Guided: half the rest, at least 2.
+        let guided = cut_tasks(&clusters, |rest| (rest / 2).max(2));
+        let lens: Vec<u32> = guided.iter().map(|t| t.1.iter().sum()).collect();
+        assert_eq!(lens, vec![7, 3, 2, 2]);
+        let plan = crate::farm::TaskPlan {
+            max: 1000,
+            min: 100,
+            threads: 2,
+        };
+        assert_eq!(plan.next(1_000_000), 1000);
+        assert_eq!(plan.next(2000), 500);
+        assert_eq!(plan.next(10), 100);
     }
 }

@@ -133,6 +133,24 @@ pub struct TaskOutput {
     pub counters: TraceCounters,
 }
 
+/// Task sizes for one batch (see [`Farm::task_plan`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TaskPlan {
+    /// Largest task, in rays.
+    pub max: usize,
+    /// Smallest task (but the batch's last), in rays.
+    pub min: usize,
+    /// Tracing threads of the eligible workers.
+    pub threads: usize,
+}
+
+impl TaskPlan {
+    /// Size of the next task when `remaining` rays of the batch are not yet in a task.
+    pub fn next(&self, remaining: usize) -> usize {
+        (remaining / (2 * self.threads)).clamp(self.min, self.max)
+    }
+}
+
 /// Per-worker counters (in `--stats-json` under `farm.workers`).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct WorkerStats {
@@ -199,7 +217,7 @@ pub struct FarmTotals {
     pub check_s: f64,
     /// Seconds the render thread waited for batches.
     pub wait_s: f64,
-    /// Task size in rays chosen for the last batch.
+    /// Largest task in rays chosen for the last batch.
     pub task_rays: u64,
 }
 
@@ -682,10 +700,9 @@ impl Farm {
         }
     }
 
-    /// Rays per task for a batch of `batch_rays`: enough for `target_task_s` of tracing at
-    /// the measured per-thread rate, few enough that every worker thread gets about three
-    /// tasks, and within the message limit.
-    pub fn task_rays(&self, batch_rays: usize) -> usize {
+    /// How to cut a batch into tasks: guided self-scheduling, so tasks shrink as the batch
+    /// drains and the last ones, which decide when the batch barrier falls, are short.
+    pub fn task_plan(&self) -> TaskPlan {
         let st = self.lock();
         let threads: usize = st
             .workers
@@ -694,17 +711,21 @@ impl Farm {
             .map(|w| w.stats.threads.max(1) as usize)
             .sum::<usize>()
             .max(1);
+        // The largest task takes about `target_task_s` at the measured per-thread rate.
         let by_rate = if st.traced.1 > 0.0 {
             (st.traced.0 as f64 / st.traced.1 * self.cfg.target_task_s) as usize
         } else {
             8192
         };
-        let by_balance = batch_rays.div_ceil(3 * threads);
         let by_message = (self.cfg.max_message_bytes.saturating_sub(4096)) / wire::RAY_BYTES;
-        by_rate
-            .min(by_balance)
+        let max = by_rate
             .clamp(256, self.cfg.max_task_rays.max(256))
-            .min(by_message.max(1))
+            .min(by_message.max(1));
+        TaskPlan {
+            max,
+            min: (max / 16).max(256).min(max),
+            threads,
+        }
     }
 
     /// Runs one batch to completion: every task gets exactly one accepted result, returned
@@ -773,10 +794,10 @@ impl Farm {
     }
 
     /// Adds coordinator-side packing time to the totals.
-    pub fn note_encode(&self, seconds: f64, task_rays: usize) {
+    pub fn note_encode(&self, seconds: f64, plan: TaskPlan) {
         let mut st = self.lock();
         st.totals.encode_s += seconds;
-        st.totals.task_rays = task_rays as u64;
+        st.totals.task_rays = plan.max as u64;
     }
 
     /// Makes every wait fail with `why` (Ctrl-C, server failure).

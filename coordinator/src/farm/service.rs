@@ -229,7 +229,11 @@ pub async fn serve(
     let service = InterceptedService::new(service, Auth::new(cfg.token.as_deref()));
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(5)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(10)));
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        // Tasks are hundreds of kilobytes: HTTP/2's default 64 KiB windows would stall
+        // every message on window updates.
+        .initial_stream_window_size(Some(pb::STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(pb::CONNECTION_WINDOW_BYTES));
     if let Some(tls) = tls {
         builder = builder.tls_config(
             tonic::transport::ServerTlsConfig::new()
