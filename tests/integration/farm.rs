@@ -182,8 +182,12 @@ fn worker(url: &str, name: &str, extra: &[&str]) -> Proc {
                 name,
                 "--once",
             ])
-            .args(["--connect-timeout", "60"])
             .args(extra)
+            .args(if extra.contains(&"--connect-timeout") {
+                &[][..]
+            } else {
+                &["--connect-timeout", "60"][..]
+            })
             .env_remove("CLUSTRACE_TOKEN")
             .env("RUST_LOG", "info"),
     )
@@ -418,4 +422,49 @@ fn no_worker_left_fails_cleanly_after_the_timeout() {
     assert!(log.contains("workers needed were ready"), "{log}");
     assert!(!log.contains("panicked"), "{log}");
     assert!(!out.exists(), "no image from a failed render");
+}
+
+#[test]
+fn tls_workers_render_the_in_process_image_and_plain_text_is_refused() {
+    let dir = Dir::new("tls");
+    let want = reference(&dir, SMALL);
+    let key = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("cert");
+    let (cert, pem_key) = (dir.path("cert.pem"), dir.path("key.pem"));
+    std::fs::write(&cert, key.cert.pem()).expect("write cert");
+    std::fs::write(&pem_key, key.signing_key.serialize_pem()).expect("write key");
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (cert_s, key_s) = (
+        cert.to_str().expect("utf-8"),
+        pem_key.to_str().expect("utf-8"),
+    );
+    let (mut coord, url) = coordinator(
+        &out,
+        &stats,
+        SMALL,
+        &[
+            "--min-workers",
+            "1",
+            "--tls-cert",
+            cert_s,
+            "--tls-key",
+            key_s,
+        ],
+    );
+    // Plain HTTP/2 to a TLS port never becomes a worker.
+    let mut plain = worker(&url, "plain", &["--connect-timeout", "1"]);
+    let (status, log) = plain.finish();
+    assert_eq!(status.code(), Some(1), "{log}");
+    assert!(log.contains("no coordinator at"), "{log}");
+    let https = url.replacen("http://", "https://", 1);
+    let mut secure = worker(
+        &https,
+        "secure",
+        &["--tls-ca", cert_s, "--tls-domain", "localhost"],
+    );
+    assert_same_image(&mut coord, &out, &want);
+    let (status, log) = secure.finish();
+    assert!(status.success(), "{log}");
+    let farm = farm_stats(&stats);
+    assert_eq!(farm["workers"].as_array().map(Vec::len), Some(1), "{farm}");
+    assert!(worker_named(&farm, "secure")["tasks"].as_u64() > Some(0));
 }

@@ -96,6 +96,15 @@ enum Failure {
     Broken(String),
 }
 
+/// A failure before the welcome: the coordinator was not reached as a coordinator (nothing
+/// listens, or it speaks another transport), so the connect timeout applies.
+fn before_welcome(s: &Status) -> Failure {
+    match from_status(s) {
+        Failure::Broken(m) => Failure::Connect(m),
+        f => f,
+    }
+}
+
 fn from_status(s: &Status) -> Failure {
     let m = format!("{:?}: {}", s.code(), s.message());
     match s.code() {
@@ -252,9 +261,9 @@ async fn session(
     let mut inbound = client
         .work(ReceiverStream::new(rx))
         .await
-        .map_err(|s| from_status(&s))?
+        .map_err(|s| before_welcome(&s))?
         .into_inner();
-    let welcome = match inbound.message().await.map_err(|s| from_status(&s))? {
+    let welcome = match inbound.message().await.map_err(|s| before_welcome(&s))? {
         Some(pb::CoordinatorMessage {
             msg: Some(In::Welcome(w)),
         }) => w,
