@@ -43,7 +43,27 @@ pub fn trace_packed(
             want: usize::try_from(total).unwrap_or(usize::MAX),
         });
     }
-    let ids: Vec<u32> = (0..rays.len() as u32).collect();
+    IDS.with_borrow_mut(|ids| {
+        if ids.len() < rays.len() {
+            ids.extend(ids.len() as u32..rays.len() as u32);
+        }
+        trace_decoded(bvh, kind, traversal, &rays, sizes, &ids[..rays.len()])
+    })
+}
+
+thread_local! {
+    /// 0, 1, 2, ...: the ray ids of a task, kept between tasks.
+    static IDS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn trace_decoded(
+    bvh: &Bvh,
+    kind: RayKind,
+    traversal: Traversal,
+    rays: &[clustrace_common::ray::Ray],
+    sizes: &[u32],
+    ids: &[u32],
+) -> Result<(Vec<u8>, TraceCounters), WireError> {
     let mut counters = TraceCounters::default();
     let mut at = 0usize;
     let bytes = match kind {

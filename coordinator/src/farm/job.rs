@@ -50,7 +50,9 @@ pub fn render_on_farm(
         );
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+        // One I/O thread: the tracing happens elsewhere, and on a small machine every
+        // extra busy thread here takes CPU from the workers.
+        .worker_threads(1)
         .thread_name("farm-io")
         .enable_all()
         .build()
