@@ -244,6 +244,20 @@ const LONG: &[&str] = &[
     "2304",
 ];
 
+/// A render that would take hours: it only ends by a signal.
+const ENDLESS: &[&str] = &[
+    "--width",
+    "48",
+    "--height",
+    "48",
+    "--spp",
+    "100000",
+    "--max-depth",
+    "5",
+    "--paths-in-flight",
+    "2304",
+];
+
 #[test]
 fn one_two_and_three_local_workers_render_the_in_process_image() {
     let dir = Dir::new("local");
@@ -467,4 +481,112 @@ fn tls_workers_render_the_in_process_image_and_plain_text_is_refused() {
     let farm = farm_stats(&stats);
     assert_eq!(farm["workers"].as_array().map(Vec::len), Some(1), "{farm}");
     assert!(worker_named(&farm, "secure")["tasks"].as_u64() > Some(0));
+}
+
+#[test]
+fn losing_the_last_worker_mid_render_fails_cleanly_after_the_timeout() {
+    let dir = Dir::new("orphaned");
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(&out, &stats, LONG, &["--worker-timeout", "0.5"]);
+    let mut only = worker(&url, "only", &[]);
+    coord.wait_for("pass 2/");
+    only.child.kill().expect("SIGKILL");
+    let (status, log) = coord.finish();
+    assert!(!status.success(), "{log}");
+    assert!(log.contains("no worker can take the"), "{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    assert!(
+        !out.exists() && !stats.exists(),
+        "nothing written by a failed render"
+    );
+}
+
+#[test]
+fn a_worker_serves_successive_jobs_and_skips_the_upload_of_a_scene_it_holds() {
+    let dir = Dir::new("jobs");
+    let want = reference(&dir, SMALL);
+    let (out1, stats1) = (dir.path("job1.exr"), dir.path("job1.json"));
+    let (mut job1, url) = coordinator(&out1, &stats1, SMALL, &[]);
+    let port = url.rsplit(':').next().expect("port").to_string();
+    // Not --once: it serves job after job, reconnecting with backoff in between.
+    let mut w = Proc::spawn(
+        Command::new(binary("clustrace-worker"))
+            .args(["--coordinator", &url, "--threads", "1", "--name", "steady"])
+            .env_remove("CLUSTRACE_TOKEN")
+            .env("RUST_LOG", "info"),
+    );
+    assert_same_image(&mut job1, &out1, &want);
+    w.wait_for("coordinator says goodbye");
+    let (out2, stats2) = (dir.path("job2.exr"), dir.path("job2.json"));
+    let listen = format!("127.0.0.1:{port}");
+    let mut args = vec!["--listen", listen.as_str(), "--stats-json"];
+    args.push(stats2.to_str().expect("utf-8"));
+    let mut job2 = Proc::spawn(&mut render_cmd(&out2, SMALL, &args));
+    assert_same_image(&mut job2, &out2, &want);
+    let first = farm_stats(&stats1);
+    let second = farm_stats(&stats2);
+    assert!(worker_named(&first, "steady")["scene_bytes_fetched"].as_u64() > Some(0));
+    assert_eq!(
+        worker_named(&second, "steady")["scene_bytes_fetched"],
+        0,
+        "{second}"
+    );
+    assert_eq!(second["totals"]["scene_bytes_sent"], 0, "{second}");
+    w.signal("TERM");
+    let (status, log) = w.finish();
+    assert!(status.success(), "{log}");
+}
+
+/// Pids of processes whose command line contains `needle`.
+fn processes_with(needle: &str) -> Vec<u32> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        if let Ok(cmd) = std::fs::read(entry.path().join("cmdline"))
+            && String::from_utf8_lossy(&cmd)
+                .replace('\0', " ")
+                .contains(needle)
+        {
+            found.push(pid);
+        }
+    }
+    found
+}
+
+/// Waits (bounded) until no process's command line contains `needle`.
+fn assert_all_gone(needle: &str) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !processes_with(needle).is_empty() {
+        assert!(
+            Instant::now() < deadline,
+            "orphans: {:?}",
+            processes_with(needle)
+        );
+        std::thread::yield_now();
+    }
+}
+
+#[test]
+fn a_local_farm_leaves_no_orphans_on_ctrl_c_or_when_killed() {
+    let dir = Dir::new("orphans");
+    for sig in ["INT", "KILL"] {
+        let out = dir.path(&format!("{sig}.exr"));
+        let mut coord = Proc::spawn(&mut render_cmd(
+            &out,
+            ENDLESS,
+            &["--workers", "2", "--worker-threads", "1"],
+        ));
+        let line = coord.wait_for("listening on ");
+        let addr = line.rsplit(' ').next().expect("address").to_string();
+        coord.wait_for("pass 2/");
+        let needle = format!("--coordinator http://{addr}");
+        assert_eq!(processes_with(&needle).len(), 2, "two workers running");
+        coord.signal(sig);
+        let (status, log) = coord.finish();
+        assert!(!status.success(), "{log}");
+        assert_all_gone(&needle);
+        assert!(!out.exists(), "no image from an interrupted render");
+    }
 }
