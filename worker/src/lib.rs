@@ -74,7 +74,7 @@ fn trace_decoded(
                 trace_cluster_closest(
                     bvh,
                     traversal,
-                    &rays,
+                    rays,
                     &ids[r.clone()],
                     &mut hits[r],
                     &mut counters,
@@ -90,7 +90,7 @@ fn trace_decoded(
                 trace_cluster_occluded(
                     bvh,
                     traversal,
-                    &rays,
+                    rays,
                     &ids[r.clone()],
                     &mut blocked[r],
                     &mut counters,
