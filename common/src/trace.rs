@@ -24,6 +24,29 @@ pub struct Cluster {
 #[error("{0}")]
 pub struct TraceError(pub String);
 
+/// Where a remote backend's time went in trace calls (in-process backends have none).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RemoteSplit {
+    /// Seconds packing rays into task messages (sending itself is asynchronous: in `wait_s`).
+    pub send_s: f64,
+    /// Seconds the workers spent tracing, summed over tasks (thread-seconds).
+    pub worker_trace_s: f64,
+    /// Seconds checking and decoding results.
+    pub receive_s: f64,
+    /// Seconds the caller waited for the whole batch (transfer, queueing and tracing).
+    pub wait_s: f64,
+}
+
+impl RemoteSplit {
+    /// Adds another split.
+    pub fn add(&mut self, o: &RemoteSplit) {
+        self.send_s += o.send_s;
+        self.worker_trace_s += o.worker_trace_s;
+        self.receive_s += o.receive_s;
+        self.wait_s += o.wait_s;
+    }
+}
+
 /// Something that traces batches of rays against the scene.
 pub trait TraceBackend: Send + Sync {
     /// A short name for statistics.
@@ -49,6 +72,11 @@ pub trait TraceBackend: Send + Sync {
         clusters: &[Cluster],
         out: &mut [bool],
     ) -> Result<TraceCounters, TraceError>;
+
+    /// The time split of the trace calls since the last call of this (remote backends).
+    fn take_split(&self) -> Option<RemoteSplit> {
+        None
+    }
 }
 
 /// How the rays of one cluster are traversed; both give the same bits.

@@ -50,6 +50,9 @@ pub struct RayStats {
     pub traverse_s: f64,
     /// Whether the rays were sorted into clusters (clustered mode), and why, per pass.
     pub sorted: Vec<(bool, String)>,
+    /// On the farm: where the traverse time went (send, worker trace, receive, wait).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub remote: Option<clustrace_common::trace::RemoteSplit>,
 }
 
 impl RayStats {

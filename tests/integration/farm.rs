@@ -332,6 +332,13 @@ fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
     let per_ray = (t["bytes_out"].as_f64().expect("out") + t["bytes_in"].as_f64().expect("in"))
         / t["rays"].as_f64().expect("rays");
     assert!(per_ray <= 48.0, "{per_ray} wire bytes per ray");
+    // Each depth's traverse stage says where its time went.
+    let all: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let remote = &all["depths"][1]["closest"]["remote"];
+    for key in ["send_s", "worker_trace_s", "receive_s", "wait_s"] {
+        assert!(remote[key].as_f64() > Some(0.0), "{key} in {remote}");
+    }
 }
 
 #[test]

@@ -38,8 +38,10 @@ pub struct FarmRun {
     pub wire_bytes_per_ray: f64,
     /// Seconds from the job's start until the last worker was ready (spawn, scene, BVH).
     pub setup_s: f64,
-    /// Seconds per depth: generate, cluster, traverse, shade.
-    pub depth_split_s: Vec<[f64; 4]>,
+    /// Seconds per depth: generate, cluster, traverse (wall), and of the traverse stage on
+    /// the farm: send (pack), trace (worker thread-seconds / workers), receive (check); then
+    /// shade.
+    pub depth_split_s: Vec<[f64; 7]>,
     /// Farm stage split: pack rays, sum of worker trace time / workers, check results,
     /// render-thread wait.
     pub farm_split_s: Option<[f64; 4]>,
@@ -178,10 +180,16 @@ fn summarize(config: &str, s: &Sample, reference: &[u32], base_rays_per_s: f64) 
             .depths
             .iter()
             .map(|d| {
+                let mut r = d.closest.remote.unwrap_or_default();
+                r.add(&d.shadow.remote.unwrap_or_default());
+                let workers = farm.map_or(1, |f| f.workers.len().max(1)) as f64;
                 [
                     d.generate_s,
                     d.closest.cluster_s + d.shadow.cluster_s,
                     d.closest.traverse_s + d.shadow.traverse_s,
+                    r.send_s,
+                    r.worker_trace_s / workers,
+                    r.receive_s,
                     d.shade_s,
                 ]
             })
@@ -337,7 +345,7 @@ fn markdown(r: &FarmReport) -> String {
                 if run.identical { "yes" } else { "NO" }
             );
         }
-        s += "\nPer depth (generate / cluster / traverse / shade, seconds):\n\n| config |";
+        s += "\nPer depth, seconds: generate / cluster / traverse / shade; on the farm, traverse = wait for the batch, of which send (pack) / trace (per worker) / receive (check):\n\n| config |";
         let depths = sc.runs.first().map_or(0, |r| r.depth_split_s.len());
         for d in 0..depths {
             s += &format!(" depth {d} |");
@@ -348,7 +356,11 @@ fn markdown(r: &FarmReport) -> String {
         for run in &sc.runs {
             s += &format!("| {} |", run.config);
             for d in &run.depth_split_s {
-                s += &format!(" {:.3} / {:.3} / {:.3} / {:.3} |", d[0], d[1], d[2], d[3]);
+                s += &format!(" {:.3} / {:.3} / {:.3} / {:.3}", d[0], d[1], d[2], d[6]);
+                if run.farm.is_some() {
+                    s += &format!(" ({:.3} / {:.3} / {:.3})", d[3], d[4], d[5]);
+                }
+                s += " |";
             }
             s += "\n";
         }

@@ -2,12 +2,12 @@
 //! cluster larger than a task is split; tracing is exact per ray, so the cut never changes a
 //! hit), the farm runs them, and the results are written back in trace order.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use clustrace_common::bvh::TraceCounters;
 use clustrace_common::ray::{Hit, Ray};
-use clustrace_common::trace::{Cluster, TraceBackend, TraceError, Traversal};
+use clustrace_common::trace::{Cluster, RemoteSplit, TraceBackend, TraceError, Traversal};
 use clustrace_common::wire;
 use clustrace_proto as pb;
 
@@ -16,12 +16,16 @@ use super::{Farm, Kind, Outcome, TaskSpec};
 /// Traces on the farm's workers.
 pub struct RemoteBackend {
     farm: Arc<Farm>,
+    split: Mutex<RemoteSplit>,
 }
 
 impl RemoteBackend {
     /// A backend over `farm`.
     pub fn new(farm: Arc<Farm>) -> RemoteBackend {
-        RemoteBackend { farm }
+        RemoteBackend {
+            farm,
+            split: Mutex::new(RemoteSplit::default()),
+        }
     }
 
     fn run(
@@ -57,10 +61,20 @@ impl RemoteBackend {
                 }
             })
             .collect();
-        self.farm.note_encode(t.elapsed().as_secs_f64(), plan);
+        let send_s = t.elapsed().as_secs_f64();
+        self.farm.note_encode(send_s, plan);
+        let t = Instant::now();
+        let outputs = self.farm.run_batch(tasks)?;
+        let mut split = RemoteSplit {
+            send_s,
+            wait_s: t.elapsed().as_secs_f64(),
+            ..RemoteSplit::default()
+        };
         let mut counters = TraceCounters::default();
         let mut at = 0;
-        for output in self.farm.run_batch(tasks)? {
+        for output in outputs {
+            split.worker_trace_s += output.trace_s;
+            split.receive_s += output.check_s;
             let len = match &output.outcome {
                 Outcome::Closest(h) => h.len(),
                 Outcome::Occlusion(b) => b.len(),
@@ -69,6 +83,10 @@ impl RemoteBackend {
             at += len;
             counters.add(&output.counters);
         }
+        self.split
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .add(&split);
         Ok(counters)
     }
 }
@@ -116,6 +134,12 @@ fn mismatch() -> TraceError {
 impl TraceBackend for RemoteBackend {
     fn name(&self) -> String {
         "farm".into()
+    }
+
+    fn take_split(&self) -> Option<RemoteSplit> {
+        Some(std::mem::take(
+            &mut *self.split.lock().unwrap_or_else(|p| p.into_inner()),
+        ))
     }
 
     fn trace_closest(

@@ -131,6 +131,10 @@ pub struct TaskOutput {
     pub outcome: Outcome,
     /// Work the worker did.
     pub counters: TraceCounters,
+    /// Seconds the worker spent tracing it.
+    pub trace_s: f64,
+    /// Seconds the coordinator spent checking it.
+    pub check_s: f64,
 }
 
 /// Task sizes for one batch (see [`Farm::task_plan`]).
@@ -487,7 +491,12 @@ impl Farm {
                     w.stats.rays += rays;
                     w.stats.busy_s += result.trace_s.max(0.0);
                 }
-                st.tasks[lease.task].output = Some(TaskOutput { outcome, counters });
+                st.tasks[lease.task].output = Some(TaskOutput {
+                    outcome,
+                    counters,
+                    trace_s: result.trace_s.max(0.0),
+                    check_s,
+                });
                 st.done += 1;
                 self.changed.notify_all();
             }

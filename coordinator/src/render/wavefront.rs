@@ -40,6 +40,7 @@ pub struct SceneFacts {
 /// What the trace stages of a pass share.
 struct StageContext<'a> {
     settings: &'a RenderSettings,
+    backend: &'a dyn TraceBackend,
     bounds: (Vec3, Vec3),
     bvh_bytes: usize,
 }
@@ -93,6 +94,9 @@ fn trace_stage<T: Copy + Send + Default>(
     }
     stats.traverse_s += t.elapsed().as_secs_f64();
     stats.add_trace(&counters, &clustering.clusters);
+    if let Some(split) = sc.backend.take_split() {
+        stats.remote.get_or_insert_default().add(&split);
+    }
     // Bytes of the order, the sort pairs and the sorted results, per ray.
     Ok(clustering.order.capacity() * 4
         + clustering.order.len() * (12 + 16)
@@ -111,6 +115,7 @@ pub fn render_pass(
 ) -> Result<Vec<PathSample>, TraceError> {
     let sc = StageContext {
         settings,
+        backend,
         bounds: facts.bounds,
         bvh_bytes: facts.bvh_bytes,
     };
