@@ -17,9 +17,9 @@ use clustrace_common::trace::Traversal;
 
 use crate::backend::LocalBackend;
 use crate::cluster::{ClusterParams, ClusterPolicy};
-use crate::farm::FarmConfig;
 use crate::farm::job::{FarmJob, render_on_farm};
 use crate::farm::service::TlsFiles;
+use crate::farm::{FarmConfig, Schedule};
 use crate::render::{self, Mode, Prepared, RenderSettings};
 
 /// Distributed path tracer with deferred, clustered tracing of secondary rays.
@@ -40,6 +40,12 @@ pub enum Command {
     Scene(SceneArgs),
     /// Run the benchmark: classic vs wavefront vs clustered on the same rays and BVH.
     Bench(crate::bench::BenchArgs),
+    /// Check that a coordinator answers on URL (exit 0) or not (exit 1): the container
+    /// health probe.
+    Probe {
+        /// The coordinator, e.g. http://127.0.0.1:7878.
+        url: String,
+    },
 }
 
 /// Options of `clustrace render`.
@@ -153,6 +159,10 @@ pub struct FarmArgs {
     /// Farm: most rays in one task.
     #[arg(long, default_value_t = 1 << 16)]
     pub max_task_rays: usize,
+    /// Farm: pull (workers with free credits take the next task: balances unequal workers)
+    /// or static (equal shares of each batch per worker: the baseline of the experiments).
+    #[arg(long, value_enum, default_value_t = Schedule::Pull)]
+    pub schedule: Schedule,
 }
 
 impl FarmArgs {
@@ -207,6 +217,7 @@ impl FarmArgs {
                 worker_timeout: secs(self.worker_timeout, "--worker-timeout")?,
                 max_message_bytes: self.max_message_bytes,
                 max_task_rays: self.max_task_rays.max(1),
+                schedule: self.schedule,
                 ..FarmConfig::default()
             },
             tls,
@@ -341,6 +352,16 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => render_command(&args),
         Command::Scene(args) => scene_command(&args),
         Command::Bench(args) => crate::bench::run(&args),
+        Command::Probe { url } => {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the runtime")?;
+            rt.block_on(clustrace_proto::probe(&url, Duration::from_secs(3)))
+                .map_err(anyhow::Error::msg)?;
+            println!("{url}: coordinator answers");
+            Ok(())
+        }
     }
 }
 

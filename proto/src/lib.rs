@@ -22,3 +22,34 @@ pub const STREAM_WINDOW_BYTES: u32 = 8 << 20;
 
 /// HTTP/2 connection flow-control window of both sides.
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 << 20;
+
+/// Liveness probe of a coordinator (container health checks): true if `url` answers a gRPC
+/// call with any status (a refusal of an empty scene request counts: the server is up).
+pub async fn probe(url: &str, timeout: std::time::Duration) -> Result<(), String> {
+    let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
+        .map_err(|e| format!("{url}: {e}"))?
+        .connect_timeout(timeout)
+        .timeout(timeout);
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|e| format!("cannot reach {url}: {e}"))?;
+    let mut client = farm_client::FarmClient::new(channel);
+    match client
+        .fetch_scene(SceneRequest {
+            scene_hash: Vec::new(),
+        })
+        .await
+    {
+        Ok(_) => Ok(()),
+        Err(s)
+            if matches!(
+                s.code(),
+                tonic::Code::NotFound | tonic::Code::Unauthenticated | tonic::Code::InvalidArgument
+            ) =>
+        {
+            Ok(())
+        }
+        Err(s) => Err(format!("{url} answered {:?}: {}", s.code(), s.message())),
+    }
+}

@@ -597,3 +597,26 @@ fn a_local_farm_leaves_no_orphans_on_ctrl_c_or_when_killed() {
         assert!(!out.exists(), "no image from an interrupted render");
     }
 }
+
+#[test]
+fn the_static_schedule_splits_each_batch_equally_and_renders_the_same_image() {
+    let dir = Dir::new("static");
+    let want = reference(&dir, SMALL);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let (mut coord, url) = coordinator(
+        &out,
+        &stats,
+        SMALL,
+        &["--min-workers", "2", "--schedule", "static"],
+    );
+    let _a = worker(&url, "a", &[]);
+    let _b = worker(&url, "b", &[]);
+    assert_same_image(&mut coord, &out, &want);
+    let farm = farm_stats(&stats);
+    let (a, b) = (
+        worker_named(&farm, "a")["rays"].as_f64().expect("rays"),
+        worker_named(&farm, "b")["rays"].as_f64().expect("rays"),
+    );
+    // Equal shares to within the smallest task of each batch (256 rays or more).
+    assert!((a - b).abs() / (a + b) < 0.2, "shares {a} and {b}: {farm}");
+}

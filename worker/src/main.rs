@@ -52,6 +52,10 @@ struct Args {
     /// Largest scene accepted, in bytes.
     #[arg(long, default_value_t = 8 << 30)]
     max_scene_bytes: u64,
+    /// Only check that the coordinator answers (exit 0) or not (exit 1), then exit: the
+    /// container health probe.
+    #[arg(long)]
+    check: bool,
     /// Exit when stdin closes (set by `clustrace render --workers N` for its children).
     #[arg(long, hide = true)]
     watch_stdin: bool,
@@ -83,6 +87,9 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<(), WorkerError> {
+    if args.check {
+        return check(&args.coordinator);
+    }
     let threads = match args.threads {
         Some(0) => return Err(WorkerError::Config("--threads must be at least 1".into())),
         Some(n) => n,
@@ -140,6 +147,17 @@ fn run(args: Args) -> Result<(), WorkerError> {
         }
         result
     })
+}
+
+fn check(url: &str) -> Result<(), WorkerError> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| WorkerError::Config(format!("cannot start the runtime: {e}")))?;
+    rt.block_on(clustrace_proto::probe(url, Duration::from_secs(3)))
+        .map_err(WorkerError::Config)?;
+    println!("{url}: coordinator answers");
+    Ok(())
 }
 
 fn host_name() -> String {

@@ -11,7 +11,7 @@ use clustrace_common::trace::{Cluster, RemoteSplit, TraceBackend, TraceError, Tr
 use clustrace_common::wire;
 use clustrace_proto as pb;
 
-use super::{Farm, Kind, Outcome, TaskSpec};
+use super::{Farm, Kind, Outcome, Schedule, TaskSpec};
 
 /// Traces on the farm's workers.
 pub struct RemoteBackend {
@@ -43,7 +43,12 @@ impl RemoteBackend {
             Traversal::PerRay => pb::Traversal::PerRay,
             Traversal::Stream => pb::Traversal::Stream,
         };
-        let tasks: Vec<TaskSpec> = cut_tasks(clusters, |remaining| plan.next(remaining))
+        let tasks: Vec<TaskSpec> =
+            cut_tasks(clusters, |remaining| match self.farm.config().schedule {
+                Schedule::Pull => plan.next(remaining),
+                // Equal tasks, two per thread, so equal shares are equal task counts.
+                Schedule::Static => order.len().div_ceil(2 * plan.threads).clamp(1, plan.max),
+            })
             .into_iter()
             .map(|sizes| {
                 let start = sizes.0 as usize;

@@ -49,6 +49,22 @@ pub struct FarmConfig {
     pub max_failures: u32,
     /// Rays of each result re-traced on the coordinator and compared bit for bit.
     pub spot_checks: usize,
+    /// How tasks are given to workers.
+    pub schedule: Schedule,
+}
+
+/// How tasks are given to workers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// Workers pull: each task goes to the next worker with a free credit, so faster
+    /// workers take more (the load balancing).
+    #[default]
+    Pull,
+    /// The baseline to beat: at the start of each batch its tasks are split between the
+    /// ready workers in equal shares of rays, whatever their speed (a task whose worker
+    /// leaves goes to any other).
+    Static,
 }
 
 impl Default for FarmConfig {
@@ -62,6 +78,7 @@ impl Default for FarmConfig {
             target_task_s: 0.03,
             max_failures: 3,
             spot_checks: 2,
+            schedule: Schedule::Pull,
         }
     }
 }
@@ -186,6 +203,9 @@ pub struct WorkerStats {
     pub scene_bytes_fetched: u64,
     /// Seconds from the job's start to its ready message.
     pub ready_at_s: f64,
+    /// Seconds it sat idle at the ends of batches, from its last result of a batch to the
+    /// batch's end (the straggler cost of the per-depth barrier).
+    pub barrier_idle_s: f64,
     /// Whether it was blocklisted.
     pub blocklisted: bool,
     /// How it left: "connected", "left", "disconnected".
@@ -235,6 +255,8 @@ pub struct FarmStats {
 }
 
 struct Worker {
+    /// When its last accepted result of the current batch arrived.
+    last_result: Option<Instant>,
     tx: UnboundedSender<Result<pb::CoordinatorMessage, tonic::Status>>,
     ready: bool,
     leaving: bool,
@@ -253,6 +275,8 @@ struct Slot {
     spec: TaskSpec,
     attempt: u32,
     output: Option<TaskOutput>,
+    /// The worker a static schedule gave it to.
+    owner: Option<u32>,
 }
 
 struct Lease {
@@ -357,6 +381,7 @@ impl Farm {
         st.workers.insert(
             id,
             Worker {
+                last_result: None,
                 tx,
                 ready: false,
                 leaving: false,
@@ -487,6 +512,7 @@ impl Farm {
                 st.traced.0 += rays;
                 st.traced.1 += result.trace_s.max(0.0);
                 if let Some(w) = st.workers.get_mut(&id) {
+                    w.last_result = Some(Instant::now());
                     w.stats.tasks += 1;
                     w.stats.rays += rays;
                     w.stats.busy_s += result.trace_s.max(0.0);
@@ -633,10 +659,12 @@ impl Farm {
             if eligible.is_empty() {
                 return;
             }
+            let mut sent_any = false;
             for id in eligible {
-                let Some(task) = st.pending.pop_front() else {
-                    return;
+                let Some(task) = self.next_task_for(st, id) else {
+                    continue;
                 };
+                sent_any = true;
                 let lease = st.next_lease;
                 st.next_lease += 1;
                 let slot = &st.tasks[task];
@@ -678,6 +706,25 @@ impl Farm {
                         deadline: now + self.cfg.lease_timeout,
                     },
                 );
+            }
+            if !sent_any {
+                return;
+            }
+        }
+    }
+
+    /// The queued task worker `id` takes next: the first in line (pull), or the first it
+    /// owns or whose owner can no longer take it (static).
+    fn next_task_for(&self, st: &mut State, id: u32) -> Option<usize> {
+        match self.cfg.schedule {
+            Schedule::Pull => st.pending.pop_front(),
+            Schedule::Static => {
+                let pos = st.pending.iter().position(|&t| match st.tasks[t].owner {
+                    Some(o) if o == id => true,
+                    Some(o) => !st.workers.get(&o).is_some_and(Worker::eligible),
+                    None => true,
+                })?;
+                st.pending.remove(pos)
             }
         }
     }
@@ -750,8 +797,15 @@ impl Farm {
                 spec,
                 attempt: 0,
                 output: None,
+                owner: None,
             })
             .collect();
+        if self.cfg.schedule == Schedule::Static {
+            assign_equal_shares(&mut st);
+        }
+        for w in st.workers.values_mut() {
+            w.last_result = None;
+        }
         st.pending = (0..n).collect();
         st.leases.clear();
         st.done = 0;
@@ -792,6 +846,12 @@ impl Farm {
                 }
             }
             st = self.wait(st, 200);
+        }
+        let end = Instant::now();
+        let batch_start = start;
+        for w in st.workers.values_mut().filter(|w| w.eligible()) {
+            let last = w.last_result.unwrap_or(batch_start).max(batch_start);
+            w.stats.barrier_idle_s += (end - last).as_secs_f64();
         }
         let outputs = std::mem::take(&mut st.tasks)
             .into_iter()
@@ -846,6 +906,26 @@ impl Farm {
             totals: st.totals.clone(),
             workers,
         }
+    }
+}
+
+/// Static schedule: each task to the ready worker with the fewest rays so far (tasks arrive
+/// largest first, so the shares come out equal to within the smallest task).
+fn assign_equal_shares(st: &mut State) {
+    let ids: Vec<u32> = st
+        .workers
+        .iter()
+        .filter(|(_, w)| w.eligible())
+        .map(|(&id, _)| id)
+        .collect();
+    if ids.is_empty() {
+        return;
+    }
+    let mut load = vec![0usize; ids.len()];
+    for slot in &mut st.tasks {
+        let k = (0..ids.len()).min_by_key(|&k| load[k]).unwrap_or(0);
+        load[k] += slot.spec.rays.len();
+        slot.owner = Some(ids[k]);
     }
 }
 

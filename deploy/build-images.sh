@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Builds statically linked release binaries of clustrace and clustrace-worker and two images
+# FROM scratch around them (no base image: the machines have no registry). Prints the images'
+# sizes. Usage: deploy/build-images.sh [TAG]   (default tag: latest)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+tag=${1:-latest}
+target=x86_64-unknown-linux-gnu
+RUSTFLAGS='-C target-feature=+crt-static' \
+    cargo build --release --target "$target" -p clustrace-coordinator -p clustrace-worker
+ctx=$(mktemp -d)
+trap 'rm -rf "$ctx"' EXIT
+for bin in clustrace clustrace-worker; do
+    # Line tables are for profiling on the host; the images carry stripped binaries.
+    strip -o "$ctx/$bin" "target/$target/release/$bin"
+done
+docker build --quiet -f deploy/Dockerfile.coordinator -t "clustrace-coordinator:$tag" "$ctx" >/dev/null
+docker build --quiet -f deploy/Dockerfile.worker -t "clustrace-worker:$tag" "$ctx" >/dev/null
+docker image ls --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep "^clustrace-.*:$tag "

@@ -1,0 +1,87 @@
+# A clustrace render farm on one Docker host: a coordinator and N workers on a private
+# network. Build the images first (deploy/build-images.sh), then:
+#
+#   CLUSTRACE_TOKEN=... docker-compose -f deploy/docker-compose.yml up --scale worker=3
+#
+# The coordinator renders $SCENE from $SCENES to $OUT/$OUTPUT and exits; workers serve until
+# stopped. Heterogeneous workers (CPU quotas 1.0, 0.5, 0.25):
+#
+#   docker-compose -f deploy/docker-compose.yml --profile hetero up --scale worker=0
+#
+# Compose file format 2.4 (CPU quotas, health-gated start) so docker-compose 1.29 runs it.
+version: "2.4"
+
+x-worker: &worker
+  image: clustrace-worker:${TAG:-latest}
+  command: ["--coordinator", "http://coordinator:7878", "--threads", "${WORKER_THREADS:-1}"]
+  environment:
+    CLUSTRACE_TOKEN: ${CLUSTRACE_TOKEN:?set CLUSTRACE_TOKEN to a shared secret}
+  networks: [farm]
+  depends_on:
+    coordinator:
+      condition: service_healthy
+  healthcheck:
+    test: ["CMD", "/clustrace-worker", "--check", "--coordinator", "http://coordinator:7878"]
+    interval: 2s
+    timeout: 5s
+    retries: 3
+  stop_grace_period: 30s
+
+services:
+  coordinator:
+    image: clustrace-coordinator:${TAG:-latest}
+    command:
+      - render
+      - /scenes/${SCENE:-cornell-box.gltf}
+      - -o
+      - /out/${OUTPUT:-image.exr}
+      - --stats-json
+      - /out/${STATS:-stats.json}
+      - --listen
+      - 0.0.0.0:7878
+      - --min-workers
+      - "${MIN_WORKERS:-1}"
+      - --width
+      - "${WIDTH:-256}"
+      - --height
+      - "${HEIGHT:-256}"
+      - --spp
+      - "${SPP:-16}"
+      - --paths-in-flight
+      - "${PATHS_IN_FLIGHT:-1048576}"
+      - --schedule
+      - "${SCHEDULE:-pull}"
+      - --verbose
+    environment:
+      CLUSTRACE_TOKEN: ${CLUSTRACE_TOKEN:?set CLUSTRACE_TOKEN to a shared secret}
+    volumes:
+      - ${SCENES:-../scenes}:/scenes:ro
+      - ${OUT:-./out}:/out
+    networks: [farm]
+    healthcheck:
+      test: ["CMD", "/clustrace", "probe", "http://127.0.0.1:7878"]
+      interval: 1s
+      timeout: 5s
+      retries: 30
+
+  worker:
+    <<: *worker
+
+  # The heterogeneous profile: three unequal compute modules.
+  worker-full:
+    <<: *worker
+    cpus: 1.0
+    profiles: [hetero]
+  worker-half:
+    <<: *worker
+    cpus: 0.5
+    profiles: [hetero]
+  worker-quarter:
+    <<: *worker
+    cpus: 0.25
+    profiles: [hetero]
+
+networks:
+  farm:
+    # No route out: the farm only talks to itself.
+    internal: true
