@@ -2,6 +2,7 @@
 
 mod bad_input;
 mod bundled_scene;
+mod deploy;
 mod farm;
 mod farm_protocol;
 mod furnace;

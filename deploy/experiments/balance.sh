@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Load-balancing experiment: the heterogeneous profile of deploy/docker-compose.yml (three
+# workers with CPU quotas 1.0, 0.5 and 0.25) renders the bundled scene under each schedule
+# the coordinator offers (pull with credits; static equal split, the baseline), and
+# balance_report.py writes the table: makespan against the ideal proportional split, each
+# worker's share of rays against its share of CPU, and its idle time at the ends of depths.
+# Needs the images of deploy/build-images.sh. Usage:
+#   deploy/experiments/balance.sh [OUT_DIR]     (default deploy/experiments/results)
+# Image size and samples: WIDTH, HEIGHT, SPP, PATHS_IN_FLIGHT in the environment.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+results=${1:-deploy/experiments/results}
+mkdir -p "$results"
+work=$(mktemp -d)
+chmod 0777 "$work"
+project=balance$$
+export CLUSTRACE_TOKEN=balance-$$ SCENES=$PWD/scenes OUT=$work MIN_WORKERS=3
+export WIDTH=${WIDTH:-192} HEIGHT=${HEIGHT:-192} SPP=${SPP:-32}
+export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-262144}
+if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
+compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
+trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
+for schedule in pull static; do
+    echo "balance: schedule $schedule" >&2
+    SCHEDULE=$schedule STATS=$schedule.json OUTPUT=$schedule.exr \
+        compose up -d --scale worker=0 >"$work/$schedule.log" 2>&1
+    for service in worker-full worker-half worker-quarter; do
+        echo "$service $(docker inspect -f '{{.Config.Hostname}} {{.HostConfig.NanoCpus}}' \
+            "${project}_${service}_1")" >>"$work/$schedule.cpus"
+    done
+    code=$(timeout 900 docker wait "${project}_coordinator_1")
+    docker logs "${project}_coordinator_1" >>"$work/$schedule.log" 2>&1
+    [ "$code" = 0 ] || { cat "$work/$schedule.log" >&2; exit 1; }
+    compose down -v -t 1 >/dev/null 2>&1
+done
+cmp "$work/pull.exr" "$work/static.exr" || { echo "balance: the schedules gave different images" >&2; exit 1; }
+python3 deploy/experiments/balance_report.py "$work" "$results"

@@ -1,0 +1,76 @@
+"""Tabulates deploy/experiments/balance.sh's runs: balance.json and balance.md in OUT_DIR.
+
+For each schedule: the makespan (the coordinator's render seconds), the ideal makespan of a
+split in exact proportion to each worker's measured speed (the render time outside the
+trace waits, plus all rays over the sum of the workers' rays per busy second), and per
+worker its CPU quota and share, its share of the rays, its busy time and its idle time at
+the ends of batches (the per-depth barrier's straggler cost).
+"""
+
+import json
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+
+def load(work: Path, schedule: str) -> dict:
+    stats = json.loads((work / f"{schedule}.json").read_text())
+    cpus = {}
+    for line in (work / f"{schedule}.cpus").read_text().split("\n"):
+        if line.strip():
+            service, host, nano = line.split()
+            cpus[host] = (service, int(nano) / 1e9)
+    farm, totals = stats["farm"], stats["totals"]
+    workers = [w for w in farm["workers"] if w["tasks"] > 0 or w["name"] in cpus]
+    rays = sum(w["rays"] for w in workers)
+    speed = sum(w["rays"] / w["busy_s"] for w in workers if w["busy_s"] > 0)
+    ideal = totals["render_s"] - farm["totals"]["wait_s"] + rays / speed
+    total_cpu = sum(c for _, c in cpus.values())
+    rows = []
+    for w in sorted(workers, key=lambda w: -cpus.get(w["name"], ("", 0))[1]):
+        service, cpu = cpus.get(w["name"], ("?", 0.0))
+        rows.append({
+            "service": service,
+            "cpus": cpu,
+            "cpu_share": cpu / total_cpu if total_cpu else 0.0,
+            "ray_share": w["rays"] / rays if rays else 0.0,
+            "tasks": w["tasks"],
+            "busy_s": w["busy_s"],
+            "barrier_idle_s": w["barrier_idle_s"],
+        })
+    return {
+        "schedule": schedule,
+        "makespan_s": totals["render_s"],
+        "ideal_makespan_s": ideal,
+        "over_ideal": totals["render_s"] / ideal - 1.0,
+        "rays_per_s": totals["rays_per_s"],
+        "workers": rows,
+    }
+
+
+def main() -> None:
+    work, out = Path(sys.argv[1]), Path(sys.argv[2])
+    runs = [load(work, s) for s in ("pull", "static")]
+    report = {
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
+        "command": "deploy/experiments/balance.sh",
+        "runs": runs,
+    }
+    (out / "balance.json").write_text(json.dumps(report, indent=2) + "\n")
+    md = [f"Date: {report['date']}  \nCommand: `{report['command']}`\n",
+          "| schedule | makespan s | ideal s | over ideal | M rays/s |", "|---|---|---|---|---|"]
+    for r in runs:
+        md.append(f"| {r['schedule']} | {r['makespan_s']:.2f} | {r['ideal_makespan_s']:.2f} | "
+                  f"{100 * r['over_ideal']:+.1f} % | {r['rays_per_s'] / 1e6:.2f} |")
+    md += ["", "| schedule | worker | CPUs | CPU share | ray share | tasks | busy s | idle at barriers s |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        for w in r["workers"]:
+            md.append(f"| {r['schedule']} | {w['service']} | {w['cpus']:.2f} | {100 * w['cpu_share']:.0f} % | "
+                      f"{100 * w['ray_share']:.0f} % | {w['tasks']} | {w['busy_s']:.2f} | {w['barrier_idle_s']:.2f} |")
+    (out / "balance.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
