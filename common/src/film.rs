@@ -104,17 +104,29 @@ pub fn check_writable(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes `pixels` (linear RGBA) as a 32-bit float OpenEXR file, atomically.
+/// Writes `pixels` (linear RGBA) as a 32-bit float OpenEXR file, atomically: RLE-compressed
+/// 64×64 tiles in increasing order, so the same pixels always give the same bytes (the exr
+/// crate's default order is "unspecified": tiles compressed in parallel are written as they
+/// finish, and the file's bytes then depend on timing).
 pub fn write_exr(path: &Path, width: u32, height: u32, pixels: &[[f32; 4]]) -> Result<()> {
+    use exr::prelude::*;
+    let encoding = Encoding {
+        compression: Compression::RLE,
+        blocks: Blocks::Tiles(Vec2(64, 64)),
+        line_order: LineOrder::Increasing,
+    };
+    let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
+        let p = pixels[y * width as usize + x];
+        (p[0], p[1], p[2], p[3])
+    });
     write_atomically(path, |tmp| {
-        exr::prelude::write_rgba_file(tmp, width as usize, height as usize, |x, y| {
-            let p = pixels[y * width as usize + x];
-            (p[0], p[1], p[2], p[3])
-        })
-        .map_err(|e| Error::Encode {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })
+        Image::from_encoded_channels((width as usize, height as usize), encoding, channels)
+            .write()
+            .to_file(tmp)
+            .map_err(|e| crate::Error::Encode {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })
     })
 }
 
@@ -174,4 +186,42 @@ pub fn read_exr(path: &Path) -> Result<(u32, u32, Vec<[f32; 4]>)> {
         size.height() as u32,
         image.layer_data.channel_data.pixels.1,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_pixels_always_give_the_same_exr_bytes() {
+        // Many tiles with different content, so parallel compression finishes out of order.
+        let (w, h) = (640u32, 320u32);
+        let pixels: Vec<[f32; 4]> = (0..w * h)
+            .map(|i| {
+                let v = (i.wrapping_mul(2_654_435_761) >> 20) as f32 / 4096.0;
+                [v, (i % 7) as f32, if i % 3 == 0 { v } else { 0.0 }, 1.0]
+            })
+            .collect();
+        let dir = std::env::temp_dir().join(format!("clustrace-exr-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let first = dir.join("first.exr");
+        write_exr(&first, w, h, &pixels).expect("write");
+        let want = std::fs::read(&first).expect("read");
+        for k in 0..12 {
+            let p = dir.join(format!("again-{k}.exr"));
+            write_exr(&p, w, h, &pixels).expect("write");
+            assert!(
+                std::fs::read(&p).expect("read") == want,
+                "write {k} differs"
+            );
+        }
+        let (rw, rh, back) = read_exr(&first).expect("read back");
+        assert_eq!((rw, rh), (w, h));
+        assert!(
+            back.iter()
+                .zip(&pixels)
+                .all(|(a, b)| a.map(f32::to_bits) == b.map(f32::to_bits))
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

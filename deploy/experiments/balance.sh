@@ -14,8 +14,16 @@ mkdir -p "$results"
 work=$(mktemp -d)
 chmod 0777 "$work"
 project=balance$$
-export CLUSTRACE_TOKEN=balance-$$ SCENES=$PWD/scenes OUT=$work MIN_WORKERS=3
-export WIDTH=${WIDTH:-192} HEIGHT=${HEIGHT:-192} SPP=${SPP:-32}
+# A trace-heavy scene, so the workers' CPU quotas decide: the 1 M-triangle sample model of
+# ../shared/scenes when it is there, else the bundled Cornell box.
+real=MetalRoughSpheresNoTextures/glTF-Binary/MetalRoughSpheresNoTextures.glb
+if [ -z "${SCENE:-}" ] && [ -f "../shared/scenes/$real" ]; then
+    export SCENES=$(cd ../shared/scenes && pwd) SCENE=$real
+else
+    export SCENES=${SCENES:-$PWD/scenes} SCENE=${SCENE:-cornell-box.gltf}
+fi
+export CLUSTRACE_TOKEN=balance-$$ OUT=$work MIN_WORKERS=3
+export WIDTH=${WIDTH:-128} HEIGHT=${HEIGHT:-128} SPP=${SPP:-16}
 export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-262144}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
@@ -33,5 +41,11 @@ for schedule in pull static; do
     [ "$code" = 0 ] || { cat "$work/$schedule.log" >&2; exit 1; }
     compose down -v -t 1 >/dev/null 2>&1
 done
-cmp "$work/pull.exr" "$work/static.exr" || { echo "balance: the schedules gave different images" >&2; exit 1; }
-python3 deploy/experiments/balance_report.py "$work" "$results"
+mkdir -p "$results/raw"
+cp "$work"/*.json "$work"/*.cpus "$work"/*.log "$results/raw/"
+cmp "$work/pull.exr" "$work/static.exr" || {
+    cp "$work"/*.exr "$results/raw/"
+    echo "balance: the schedules gave different images (kept in $results/raw)" >&2
+    exit 1
+}
+python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE"

@@ -21,7 +21,15 @@ def load(work: Path, schedule: str) -> dict:
             service, host, nano = line.split()
             cpus[host] = (service, int(nano) / 1e9)
     farm, totals = stats["farm"], stats["totals"]
-    workers = [w for w in farm["workers"] if w["tasks"] > 0 or w["name"] in cpus]
+    # A worker may appear more than once (a reconnect): one row per name, summed.
+    merged = {}
+    for w in farm["workers"]:
+        m = merged.setdefault(w["name"], {"name": w["name"], "rays": 0, "tasks": 0,
+                                          "busy_s": 0.0, "barrier_idle_s": 0.0, "sessions": 0})
+        for k in ("rays", "tasks", "busy_s", "barrier_idle_s"):
+            m[k] += w[k]
+        m["sessions"] += 1
+    workers = [w for w in merged.values() if w["tasks"] > 0 or w["name"] in cpus]
     rays = sum(w["rays"] for w in workers)
     speed = sum(w["rays"] / w["busy_s"] for w in workers if w["busy_s"] > 0)
     ideal = totals["render_s"] - farm["totals"]["wait_s"] + rays / speed
@@ -37,6 +45,7 @@ def load(work: Path, schedule: str) -> dict:
             "tasks": w["tasks"],
             "busy_s": w["busy_s"],
             "barrier_idle_s": w["barrier_idle_s"],
+            "sessions": w["sessions"],
         })
     return {
         "schedule": schedule,
@@ -54,10 +63,11 @@ def main() -> None:
     report = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
         "command": "deploy/experiments/balance.sh",
+        "scene": sys.argv[3] if len(sys.argv) > 3 else "",
         "runs": runs,
     }
     (out / "balance.json").write_text(json.dumps(report, indent=2) + "\n")
-    md = [f"Date: {report['date']}  \nCommand: `{report['command']}`\n",
+    md = [f"Date: {report['date']}  \nCommand: `{report['command']}`  \nScene: {report['scene']}\n",
           "| schedule | makespan s | ideal s | over ideal | M rays/s |", "|---|---|---|---|---|"]
     for r in runs:
         md.append(f"| {r['schedule']} | {r['makespan_s']:.2f} | {r['ideal_makespan_s']:.2f} | "

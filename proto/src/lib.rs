@@ -23,9 +23,11 @@ pub const STREAM_WINDOW_BYTES: u32 = 8 << 20;
 /// HTTP/2 connection flow-control window of both sides.
 pub const CONNECTION_WINDOW_BYTES: u32 = 32 << 20;
 
-/// Liveness probe of a coordinator (container health checks): true if `url` answers a gRPC
-/// call with any status (a refusal of an empty scene request counts: the server is up).
+/// Liveness probe of a coordinator (container health checks): Ok if `url` answers a gRPC
+/// call with any status (a refusal of an empty scene request counts: the server is up). With
+/// the shared token (from `CLUSTRACE_TOKEN`) the probe is not logged as a refused caller.
 pub async fn probe(url: &str, timeout: std::time::Duration) -> Result<(), String> {
+    let token = std::env::var("CLUSTRACE_TOKEN").ok();
     let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
         .map_err(|e| format!("{url}: {e}"))?
         .connect_timeout(timeout)
@@ -35,12 +37,13 @@ pub async fn probe(url: &str, timeout: std::time::Duration) -> Result<(), String
         .await
         .map_err(|e| format!("cannot reach {url}: {e}"))?;
     let mut client = farm_client::FarmClient::new(channel);
-    match client
-        .fetch_scene(SceneRequest {
-            scene_hash: Vec::new(),
-        })
-        .await
-    {
+    let mut request = tonic::Request::new(SceneRequest {
+        scene_hash: Vec::new(),
+    });
+    if let Some(value) = token.and_then(|t| format!("Bearer {t}").parse().ok()) {
+        request.metadata_mut().insert(AUTH_HEADER, value);
+    }
+    match client.fetch_scene(request).await {
         Ok(_) => Ok(()),
         Err(s)
             if matches!(
