@@ -51,6 +51,8 @@ services:
       - "${PATHS_IN_FLIGHT:-1048576}"
       - --schedule
       - "${SCHEDULE:-pull}"
+      - --background
+      - "${BACKGROUND:-0,0,0}"
       - --verbose
     environment:
       CLUSTRACE_TOKEN: ${CLUSTRACE_TOKEN:?set CLUSTRACE_TOKEN to a shared secret}

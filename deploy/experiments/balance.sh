@@ -18,7 +18,8 @@ project=balance$$
 # ../shared/scenes when it is there, else the bundled Cornell box.
 real=MetalRoughSpheresNoTextures/glTF-Binary/MetalRoughSpheresNoTextures.glb
 if [ -z "${SCENE:-}" ] && [ -f "../shared/scenes/$real" ]; then
-    export SCENES=$(cd ../shared/scenes && pwd) SCENE=$real
+    # It has no lights of its own: a white sky lights it.
+    export SCENES=$(cd ../shared/scenes && pwd) SCENE=$real BACKGROUND=${BACKGROUND:-1,1,1}
 else
     export SCENES=${SCENES:-$PWD/scenes} SCENE=${SCENE:-cornell-box.gltf}
 fi
