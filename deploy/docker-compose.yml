@@ -13,7 +13,13 @@ version: "2.4"
 
 x-worker: &worker
   image: clustrace-worker:${TAG:-latest}
-  command: ["--coordinator", "http://coordinator:7878", "--threads", "${WORKER_THREADS:-1}"]
+  command:
+    - --coordinator
+    - http://coordinator:7878
+    - --threads
+    - "${WORKER_THREADS:-1}"
+    - --credits
+    - "${WORKER_CREDITS:-2}"
   environment:
     CLUSTRACE_TOKEN: ${CLUSTRACE_TOKEN:?set CLUSTRACE_TOKEN to a shared secret}
   networks: [farm]

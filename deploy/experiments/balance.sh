@@ -24,8 +24,8 @@ else
     export SCENES=${SCENES:-$PWD/scenes} SCENE=${SCENE:-cornell-box.gltf}
 fi
 export CLUSTRACE_TOKEN=balance-$$ OUT=$work MIN_WORKERS=3
-export WIDTH=${WIDTH:-128} HEIGHT=${HEIGHT:-128} SPP=${SPP:-16}
-export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-262144}
+export WIDTH=${WIDTH:-256} HEIGHT=${HEIGHT:-256} SPP=${SPP:-32}
+export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-1048576}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
