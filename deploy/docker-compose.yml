@@ -20,6 +20,8 @@ x-worker: &worker
     - "${WORKER_THREADS:-1}"
     - --credits
     - "${WORKER_CREDITS:-2}"
+    - --added-latency-ms
+    - "${WORKER_LATENCY_MS:-0}"
   environment:
     CLUSTRACE_TOKEN: ${CLUSTRACE_TOKEN:?set CLUSTRACE_TOKEN to a shared secret}
   networks: [farm]

@@ -57,6 +57,8 @@ pub struct WorkerConfig {
     pub max_scene_bytes: u64,
     /// Misbehaviour to inject.
     pub fault: Option<Fault>,
+    /// Delay before each result is sent, emulating network latency (experiments).
+    pub added_latency: Duration,
 }
 
 /// Why the worker stopped for good.
@@ -297,6 +299,7 @@ async fn session(
         .await;
 
     let (done_tx, mut done_rx) = mpsc::unbounded_channel::<pb::WorkerMessage>();
+    let (delayed_tx, mut delayed_rx) = mpsc::unbounded_channel::<pb::WorkerMessage>();
     let mut in_flight = 0usize;
     let mut goodbye = false;
     let mut stopped = false;
@@ -332,6 +335,18 @@ async fn session(
                 Err(s) => return Err(from_status(&s)),
             },
             Some(result) = done_rx.recv() => {
+                if cfg.added_latency.is_zero() {
+                    in_flight -= 1;
+                    let _ = tx.send(result).await;
+                } else {
+                    let (later, delay) = (delayed_tx.clone(), cfg.added_latency);
+                    tokio::spawn(async move {
+                        tokio::time::sleep(delay).await;
+                        let _ = later.send(result);
+                    });
+                }
+            }
+            Some(result) = delayed_rx.recv() => {
                 in_flight -= 1;
                 let _ = tx.send(result).await;
             }

@@ -59,6 +59,10 @@ struct Args {
     /// Exit when stdin closes (set by `clustrace render --workers N` for its children).
     #[arg(long, hide = true)]
     watch_stdin: bool,
+    /// Experiments: hold each result this many milliseconds before sending it (emulated
+    /// network latency, for kernels without netem).
+    #[arg(long, default_value_t = 0.0)]
+    added_latency_ms: f64,
     /// Misbehave on purpose (fault tests).
     #[arg(long, hide = true, value_enum)]
     fault: Option<Fault>,
@@ -116,6 +120,7 @@ fn run(args: Args) -> Result<(), WorkerError> {
         max_message_bytes: args.max_message_bytes,
         max_scene_bytes: args.max_scene_bytes,
         fault: args.fault,
+        added_latency: Duration::from_secs_f64(args.added_latency_ms.max(0.0) / 1000.0),
     };
     if args.watch_stdin {
         // The parent holds the other end: EOF means it is gone, so this worker goes too.
