@@ -406,27 +406,48 @@ fn corrupt_results_are_rejected_and_the_liar_is_blocklisted() {
     assert!(liar["rejected"].as_u64() >= Some(1), "{farm}");
     assert_eq!(liar["tasks"], 0, "no corrupt result accepted: {farm}");
     assert_eq!(liar["blocklisted"], true, "{farm}");
-    assert!(farm["totals"]["requeued"].as_u64() >= liar["rejected"].as_u64());
+    // Each rejected task went back to the queue, or a backup lease already held it.
+    let t = &farm["totals"];
+    let covered = t["requeued"].as_u64().unwrap_or(0) + t["backups"].as_u64().unwrap_or(0);
+    assert!(covered >= liar["rejected"].as_u64().unwrap_or(0), "{farm}");
 }
 
 #[test]
-fn a_stalled_worker_loses_its_leases_to_the_others() {
+fn a_stalled_worker_loses_its_tasks_to_backups_or_to_lease_expiry() {
     let dir = Dir::new("stall");
     let want = reference(&dir, SMALL);
-    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
-    let (mut coord, url) = coordinator(
-        &out,
-        &stats,
-        SMALL,
-        &["--min-workers", "2", "--lease-timeout", "0.3"],
-    );
-    let _staller = worker(&url, "staller", &["--fault", "stall", "--credits", "1"]);
-    let _honest = worker(&url, "honest", &[]);
-    assert_same_image(&mut coord, &out, &want);
-    let farm = farm_stats(&stats);
-    let staller = worker_named(&farm, "staller");
-    assert!(staller["lease_expiries"].as_u64() >= Some(1), "{farm}");
-    assert_eq!(staller["tasks"], 0, "{farm}");
+    for schedule in ["pull", "static"] {
+        let out = dir.path(&format!("{schedule}.exr"));
+        let stats = dir.path(&format!("{schedule}.json"));
+        let (mut coord, url) = coordinator(
+            &out,
+            &stats,
+            SMALL,
+            &[
+                "--min-workers",
+                "2",
+                "--lease-timeout",
+                "0.3",
+                "--schedule",
+                schedule,
+            ],
+        );
+        let _staller = worker(&url, "staller", &["--fault", "stall", "--credits", "1"]);
+        let _honest = worker(&url, "honest", &[]);
+        assert_same_image(&mut coord, &out, &want);
+        let farm = farm_stats(&stats);
+        let staller = worker_named(&farm, "staller");
+        assert_eq!(staller["tasks"], 0, "{farm}");
+        if schedule == "pull" {
+            // The idle honest worker takes backup leases of the staller's tasks.
+            assert!(farm["totals"]["backups"].as_u64() >= Some(1), "{farm}");
+        } else {
+            // No backups in the static baseline: the staller's lease expires and its share
+            // of the batch goes to the other worker.
+            assert_eq!(farm["totals"]["backups"], 0, "{farm}");
+            assert!(staller["lease_expiries"].as_u64() >= Some(1), "{farm}");
+        }
+    }
 }
 
 #[test]

@@ -241,6 +241,8 @@ pub struct FarmTotals {
     pub check_s: f64,
     /// Seconds the render thread waited for batches.
     pub wait_s: f64,
+    /// Backup leases given for straggling tasks (pull schedule).
+    pub backups: u64,
     /// Largest task in rays chosen for the last batch.
     pub task_rays: u64,
 }
@@ -283,6 +285,7 @@ struct Lease {
     task: usize,
     worker: u32,
     deadline: Instant,
+    sent: Instant,
 }
 
 #[derive(Default)]
@@ -517,6 +520,8 @@ impl Farm {
                     w.stats.rays += rays;
                     w.stats.busy_s += result.trace_s.max(0.0);
                 }
+                // A backup lease of the same task (or its original) is now dead.
+                st.leases.retain(|_, l| l.task != lease.task);
                 st.tasks[lease.task].output = Some(TaskOutput {
                     outcome,
                     counters,
@@ -610,6 +615,11 @@ impl Farm {
             if let Some(w) = st.workers.get_mut(&l.worker) {
                 w.stats.lease_expiries += 1;
             }
+            // Static schedule: a worker that lets a lease expire gives up its share of the
+            // batch to whoever is free.
+            for slot in st.tasks.iter_mut().filter(|t| t.owner == Some(l.worker)) {
+                slot.owner = None;
+            }
             requeue(&mut st, l.task);
             self.note_failure(&mut st, l.worker);
         }
@@ -664,51 +674,113 @@ impl Farm {
                 let Some(task) = self.next_task_for(st, id) else {
                     continue;
                 };
-                sent_any = true;
-                let lease = st.next_lease;
-                st.next_lease += 1;
-                let slot = &st.tasks[task];
-                let msg = pb::Task {
-                    lease,
-                    attempt: slot.attempt,
-                    scene_hash: self.scene.hash.to_vec(),
-                    kind: match slot.spec.kind {
-                        Kind::Closest => pb::RayKind::Closest,
-                        Kind::Occlusion => pb::RayKind::Occlusion,
-                    } as i32,
-                    traversal: slot.spec.traversal as i32,
-                    rays: slot.spec.packed.clone(),
-                    cluster_sizes: slot.spec.cluster_sizes.clone(),
-                };
-                let bytes = prost::Message::encoded_len(&msg) as u64;
-                let Some(w) = st.workers.get_mut(&id) else {
+                if self.send_task(st, id, task, now) {
+                    sent_any = true;
+                } else {
                     st.pending.push_front(task);
-                    continue;
-                };
-                let sent = w.tx.send(Ok(pb::CoordinatorMessage {
-                    msg: Some(Out::Task(msg)),
-                }));
-                if sent.is_err() {
-                    // The stream is gone; its reader reports the disconnect.
-                    w.ready = false;
-                    st.pending.push_front(task);
-                    continue;
                 }
-                w.credits -= 1;
-                w.stats.bytes_out += bytes;
-                st.totals.bytes_out += bytes;
-                st.totals.dispatches += 1;
-                st.leases.insert(
-                    lease,
-                    Lease {
-                        task,
-                        worker: id,
-                        deadline: now + self.cfg.lease_timeout,
-                    },
-                );
             }
             if !sent_any {
                 return;
+            }
+        }
+        if self.cfg.schedule == Schedule::Pull {
+            self.dispatch_backups(st, now);
+        }
+    }
+
+    /// Sends `task` to worker `id` under a new lease; false if the worker's stream is gone.
+    fn send_task(&self, st: &mut State, id: u32, task: usize, now: Instant) -> bool {
+        let lease = st.next_lease;
+        st.next_lease += 1;
+        let slot = &st.tasks[task];
+        let msg = pb::Task {
+            lease,
+            attempt: slot.attempt,
+            scene_hash: self.scene.hash.to_vec(),
+            kind: match slot.spec.kind {
+                Kind::Closest => pb::RayKind::Closest,
+                Kind::Occlusion => pb::RayKind::Occlusion,
+            } as i32,
+            traversal: slot.spec.traversal as i32,
+            rays: slot.spec.packed.clone(),
+            cluster_sizes: slot.spec.cluster_sizes.clone(),
+        };
+        let bytes = prost::Message::encoded_len(&msg) as u64;
+        let Some(w) = st.workers.get_mut(&id) else {
+            return false;
+        };
+        let sent = w.tx.send(Ok(pb::CoordinatorMessage {
+            msg: Some(Out::Task(msg)),
+        }));
+        if sent.is_err() {
+            // The stream is gone; its reader reports the disconnect.
+            w.ready = false;
+            return false;
+        }
+        w.credits -= 1;
+        w.stats.bytes_out += bytes;
+        st.totals.bytes_out += bytes;
+        st.totals.dispatches += 1;
+        st.leases.insert(
+            lease,
+            Lease {
+                task,
+                worker: id,
+                deadline: now + self.cfg.lease_timeout,
+                sent: now,
+            },
+        );
+        true
+    }
+
+    /// Straggler backups (as MapReduce's backup tasks): with nothing left in the queue, a
+    /// worker holding no lease takes a second lease on an unfinished task whose holder,
+    /// at its measured speed, is expected to finish it later than this worker could start
+    /// and finish it. The first valid result wins; the other lease is dropped.
+    fn dispatch_backups(&self, st: &mut State, now: Instant) {
+        let rate = |w: &Worker| {
+            if w.stats.busy_s > 0.0 {
+                w.stats.rays as f64 / w.stats.busy_s
+            } else {
+                0.0
+            }
+        };
+        let idle: Vec<u32> = st
+            .workers
+            .iter()
+            .filter(|(id, w)| {
+                w.eligible() && w.credits > 0 && !st.leases.values().any(|l| l.worker == **id)
+            })
+            .map(|(&id, _)| id)
+            .collect();
+        for id in idle {
+            let mine = st.workers.get(&id).map_or(0.0, rate);
+            if mine <= 0.0 {
+                continue;
+            }
+            let mut best: Option<(usize, f64)> = None;
+            for l in st.leases.values() {
+                if l.worker == id || st.leases.values().filter(|o| o.task == l.task).count() > 1 {
+                    continue;
+                }
+                let rays = st.tasks[l.task].spec.rays.len() as f64;
+                let theirs = st.workers.get(&l.worker).map_or(0.0, rate);
+                let left = if theirs > 0.0 {
+                    rays / theirs - (now - l.sent).as_secs_f64()
+                } else {
+                    f64::INFINITY
+                };
+                let gain = left - 1.5 * rays / mine;
+                if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
+                    best = Some((l.task, gain));
+                }
+            }
+            if let Some((task, _)) = best {
+                st.tasks[task].attempt += 1;
+                if self.send_task(st, id, task, now) {
+                    st.totals.backups += 1;
+                }
             }
         }
     }
@@ -719,9 +791,17 @@ impl Farm {
         match self.cfg.schedule {
             Schedule::Pull => st.pending.pop_front(),
             Schedule::Static => {
+                // An owner that cannot take its tasks (gone, blocklisted, leaving, or holding
+                // no credit and no lease: stuck) releases them to whoever asks.
+                let stuck = |o: u32| {
+                    st.workers.get(&o).is_none_or(|w| {
+                        !w.eligible()
+                            || (w.credits == 0 && !st.leases.values().any(|l| l.worker == o))
+                    })
+                };
                 let pos = st.pending.iter().position(|&t| match st.tasks[t].owner {
                     Some(o) if o == id => true,
-                    Some(o) => !st.workers.get(&o).is_some_and(Worker::eligible),
+                    Some(o) => stuck(o),
                     None => true,
                 })?;
                 st.pending.remove(pos)
@@ -915,7 +995,7 @@ fn assign_equal_shares(st: &mut State) {
     let ids: Vec<u32> = st
         .workers
         .iter()
-        .filter(|(_, w)| w.eligible())
+        .filter(|(_, w)| w.eligible() && w.credits > 0)
         .map(|(&id, _)| id)
         .collect();
     if ids.is_empty() {
@@ -930,10 +1010,15 @@ fn assign_equal_shares(st: &mut State) {
 }
 
 fn requeue(st: &mut State, task: usize) {
+    // Another lease (a backup) still working on it: nothing is lost yet.
+    if st.leases.values().any(|l| l.task == task) {
+        return;
+    }
     if let Some(slot) = st.tasks.get_mut(task)
         && slot.output.is_none()
     {
         slot.attempt += 1;
+        slot.owner = None;
         st.pending.push_front(task);
         st.totals.requeued += 1;
     }
