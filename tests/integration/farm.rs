@@ -427,7 +427,7 @@ fn a_stalled_worker_loses_its_tasks_to_backups_or_to_lease_expiry() {
                 "--min-workers",
                 "2",
                 "--lease-timeout",
-                "0.3",
+                "1",
                 "--schedule",
                 schedule,
             ],
