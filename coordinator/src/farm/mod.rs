@@ -735,10 +735,12 @@ impl Farm {
     }
 
     /// Straggler backups (as MapReduce's backup tasks): with nothing left in the queue, a
-    /// worker holding no lease takes a second lease on an unfinished task whose holder,
-    /// at its measured speed, is expected to finish it later than this worker could start
-    /// and finish it. The first valid result wins; the other lease is dropped.
+    /// worker with a free credit takes a second lease on an unfinished task that its holder,
+    /// working through its leases in order at its measured speed, is expected to finish
+    /// later than this worker could (after its own leases, with a 25 % margin). The first
+    /// valid result wins; the other lease is dropped.
     fn dispatch_backups(&self, st: &mut State, now: Instant) {
+        let (finish, free) = expected_finishes(st, now);
         let rate = |w: &Worker| {
             if w.stats.busy_s > 0.0 {
                 w.stats.rays as f64 / w.stats.busy_s
@@ -746,32 +748,23 @@ impl Farm {
                 0.0
             }
         };
-        let idle: Vec<u32> = st
+        let takers: Vec<u32> = st
             .workers
             .iter()
-            .filter(|(id, w)| {
-                w.eligible() && w.credits > 0 && !st.leases.values().any(|l| l.worker == **id)
-            })
+            .filter(|(_, w)| w.eligible() && w.credits > 0 && rate(w) > 0.0)
             .map(|(&id, _)| id)
             .collect();
-        for id in idle {
+        for id in takers {
             let mine = st.workers.get(&id).map_or(0.0, rate);
-            if mine <= 0.0 {
-                continue;
-            }
+            let my_free = free.get(&id).copied().unwrap_or(0.0);
             let mut best: Option<(usize, f64)> = None;
-            for l in st.leases.values() {
+            for (lease, l) in &st.leases {
                 if l.worker == id || st.leases.values().filter(|o| o.task == l.task).count() > 1 {
                     continue;
                 }
                 let rays = st.tasks[l.task].spec.rays.len() as f64;
-                let theirs = st.workers.get(&l.worker).map_or(0.0, rate);
-                let left = if theirs > 0.0 {
-                    rays / theirs - (now - l.sent).as_secs_f64()
-                } else {
-                    f64::INFINITY
-                };
-                let gain = left - 1.5 * rays / mine;
+                let theirs = finish.get(lease).copied().unwrap_or(f64::INFINITY);
+                let gain = theirs - (my_free + 1.25 * rays / mine);
                 if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
                     best = Some((l.task, gain));
                 }
@@ -987,6 +980,45 @@ impl Farm {
             workers,
         }
     }
+}
+
+/// Seconds from `now` until each lease is expected to finish, and until each worker is
+/// expected to be free: a worker traces its leases `threads` at a time, in the order they
+/// were sent, at its measured per-thread rate (infinite for a worker with no measurement).
+fn expected_finishes(st: &State, now: Instant) -> (HashMap<u64, f64>, HashMap<u32, f64>) {
+    let mut finish = HashMap::new();
+    let mut free = HashMap::new();
+    for (&id, w) in &st.workers {
+        let rate = if w.stats.busy_s > 0.0 {
+            w.stats.rays as f64 / w.stats.busy_s
+        } else {
+            0.0
+        };
+        let mut mine: Vec<(&u64, &Lease)> =
+            st.leases.iter().filter(|(_, l)| l.worker == id).collect();
+        mine.sort_by_key(|(_, l)| l.sent);
+        let mut lanes = vec![0.0f64; w.stats.threads.max(1) as usize];
+        for (k, (lease, l)) in mine.into_iter().enumerate() {
+            let work = if rate > 0.0 {
+                st.tasks[l.task].spec.rays.len() as f64 / rate
+            } else {
+                f64::INFINITY
+            };
+            let lane = (0..lanes.len())
+                .min_by(|&a, &b| lanes[a].total_cmp(&lanes[b]))
+                .unwrap_or(0);
+            // The first `threads` leases are being traced since they were sent.
+            let started = if k < lanes.len() {
+                -(now - l.sent).as_secs_f64()
+            } else {
+                lanes[lane]
+            };
+            lanes[lane] = (started + work).max(0.0);
+            finish.insert(*lease, lanes[lane]);
+        }
+        free.insert(id, lanes.iter().copied().fold(f64::INFINITY, f64::min));
+    }
+    (finish, free)
 }
 
 /// Static schedule: each task to the ready worker with the fewest rays so far (tasks arrive
