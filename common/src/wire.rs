@@ -209,6 +209,11 @@ pub fn decode_occlusion(bytes: &[u8], rays: usize) -> Result<Vec<bool>, WireErro
         .collect()
 }
 
+/// Lowercase hex of bytes (scene hashes in messages and file names).
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// First bytes of an encoded scene geometry.
 const GEOMETRY_MAGIC: &[u8; 8] = b"CTGEOM1\0";
 

@@ -509,8 +509,13 @@ fn render_command(args: &RenderArgs) -> Result<()> {
 /// Writes `value` as pretty JSON to `path`, atomically.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     let text = serde_json::to_string_pretty(value).context("cannot serialize statistics")?;
+    write_text(path, &text)
+}
+
+/// Writes `text` to `path`, atomically.
+pub fn write_text(path: &Path, text: &str) -> Result<()> {
     film::write_atomically(path, |tmp| {
-        std::fs::write(tmp, &text).map_err(|source| clustrace_common::Error::Io {
+        std::fs::write(tmp, text).map_err(|source| clustrace_common::Error::Io {
             path: path.to_path_buf(),
             source,
         })

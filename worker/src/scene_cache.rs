@@ -34,10 +34,7 @@ pub enum SceneError {
     },
 }
 
-/// Hex of a hash.
-pub fn hex(hash: &[u8]) -> String {
-    hash.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use clustrace_common::wire::hex;
 
 /// A built scene.
 pub struct CachedScene {

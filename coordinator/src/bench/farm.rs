@@ -308,12 +308,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)?;
     crate::cli::write_json(&args.out.join("farm.json"), &report)?;
     let md = markdown(&report);
-    clustrace_common::film::write_atomically(&args.out.join("farm.md"), |tmp| {
-        std::fs::write(tmp, &md).map_err(|source| clustrace_common::Error::Io {
-            path: args.out.join("farm.md"),
-            source,
-        })
-    })?;
+    crate::cli::write_text(&args.out.join("farm.md"), &md)?;
     println!("{md}");
     Ok(())
 }

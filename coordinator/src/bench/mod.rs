@@ -443,12 +443,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     crate::cli::write_json(&args.out.join("bench.json"), &report)?;
     let md = markdown(&report);
-    clustrace_common::film::write_atomically(&args.out.join("bench.md"), |tmp| {
-        std::fs::write(tmp, &md).map_err(|source| clustrace_common::Error::Io {
-            path: args.out.join("bench.md"),
-            source,
-        })
-    })?;
+    crate::cli::write_text(&args.out.join("bench.md"), &md)?;
     println!("{md}");
     Ok(())
 }

@@ -105,10 +105,7 @@ impl SceneBlob {
     }
 }
 
-/// Hex of a hash, for messages.
-pub fn hex(hash: &[u8]) -> String {
-    hash.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use clustrace_common::wire::hex;
 
 /// What a task asks for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -268,6 +265,15 @@ struct Worker {
 }
 
 impl Worker {
+    /// Measured rays per busy second of one thread (0 before its first result).
+    fn rate(&self) -> f64 {
+        if self.stats.busy_s > 0.0 {
+            self.stats.rays as f64 / self.stats.busy_s
+        } else {
+            0.0
+        }
+    }
+
     fn eligible(&self) -> bool {
         self.ready && !self.leaving && !self.stats.blocklisted
     }
@@ -741,21 +747,14 @@ impl Farm {
     /// valid result wins; the other lease is dropped.
     fn dispatch_backups(&self, st: &mut State, now: Instant) {
         let (finish, free) = expected_finishes(st, now);
-        let rate = |w: &Worker| {
-            if w.stats.busy_s > 0.0 {
-                w.stats.rays as f64 / w.stats.busy_s
-            } else {
-                0.0
-            }
-        };
         let takers: Vec<u32> = st
             .workers
             .iter()
-            .filter(|(_, w)| w.eligible() && w.credits > 0 && rate(w) > 0.0)
+            .filter(|(_, w)| w.eligible() && w.credits > 0 && w.rate() > 0.0)
             .map(|(&id, _)| id)
             .collect();
         for id in takers {
-            let mine = st.workers.get(&id).map_or(0.0, rate);
+            let mine = st.workers.get(&id).map_or(0.0, Worker::rate);
             let my_free = free.get(&id).copied().unwrap_or(0.0);
             let mut best: Option<(usize, f64)> = None;
             for (lease, l) in &st.leases {
@@ -989,11 +988,7 @@ fn expected_finishes(st: &State, now: Instant) -> (HashMap<u64, f64>, HashMap<u3
     let mut finish = HashMap::new();
     let mut free = HashMap::new();
     for (&id, w) in &st.workers {
-        let rate = if w.stats.busy_s > 0.0 {
-            w.stats.rays as f64 / w.stats.busy_s
-        } else {
-            0.0
-        };
+        let rate = w.rate();
         let mut mine: Vec<(&u64, &Lease)> =
             st.leases.iter().filter(|(_, l)| l.worker == id).collect();
         mine.sort_by_key(|(_, l)| l.sent);
