@@ -228,12 +228,14 @@ impl FarmArgs {
 /// The clustering options, shared by `render` and `bench`.
 #[derive(Debug, Clone, clap::Args, Default)]
 pub struct ClusterArgs {
-    /// Clustering: solid angle ε of a direction bin, in steradians.
-    #[arg(long, default_value_t = 0.8)]
-    pub cluster_eps: f32,
-    /// Clustering: origin cells per axis as a power of two (Morton level).
-    #[arg(long, default_value_t = 2)]
-    pub cluster_cell: u32,
+    /// Clustering: solid angle ε of a direction bin, in steradians (default: chosen per depth
+    /// from its ray count, about 1024 rays per key; 0.8 when only --cluster-cell is given).
+    #[arg(long)]
+    pub cluster_eps: Option<f32>,
+    /// Clustering: origin cells per axis as a power of two (Morton level; default: chosen per
+    /// depth with ε, 2 when only --cluster-eps is given).
+    #[arg(long)]
+    pub cluster_cell: Option<u32>,
     /// Clustering: clusters below this size merge with their sorted neighbours.
     #[arg(long, default_value_t = 256)]
     pub cluster_min: u32,
@@ -245,11 +247,15 @@ pub struct ClusterArgs {
 impl ClusterArgs {
     /// The clustering parameters these options describe.
     pub fn params(&self) -> ClusterParams {
+        let default = ClusterParams::default();
         ClusterParams {
-            dir_bins: ClusterParams::dir_bins_for_solid_angle(self.cluster_eps),
-            origin_level: self.cluster_cell,
+            dir_bins: self
+                .cluster_eps
+                .map_or(default.dir_bins, ClusterParams::dir_bins_for_solid_angle),
+            origin_level: self.cluster_cell.unwrap_or(default.origin_level),
             min_size: self.cluster_min,
             max_size: self.cluster_max,
+            auto_size: self.cluster_eps.is_none() && self.cluster_cell.is_none(),
         }
     }
 }

@@ -28,6 +28,9 @@ pub struct ClusterParams {
     pub min_size: u32,
     /// Clusters larger than this are split.
     pub max_size: u32,
+    /// Choose `dir_bins` and `origin_level` per depth from the depth's ray count
+    /// ([`ClusterParams::sized_for`]); when false they are used as given.
+    pub auto_size: bool,
 }
 
 impl Default for ClusterParams {
@@ -39,11 +42,43 @@ impl Default for ClusterParams {
             origin_level: 2,
             min_size: 256,
             max_size: 4096,
+            auto_size: true,
         }
     }
 }
 
+/// Rays per key the automatic sizing aims at: about what the fixed default gives 1 M rays
+/// (16 direction bins × 64 cells), the setting measured best on the benchmark's depth-1 rays.
+pub const AUTO_RAYS_PER_KEY: usize = 1024;
+
 impl ClusterParams {
+    /// The parameters for a depth of `rays` rays. With `auto_size`, the key space is sized so
+    /// that a key holds about [`AUTO_RAYS_PER_KEY`] rays when rays spread evenly: few rays
+    /// get coarse bins and cells (a wide ε, large cells), so that clusters are not cut into
+    /// single rays; many rays get finer ones, so that a cluster's rays stay close in
+    /// direction and origin. Keys are split 1 : 4 between direction bins and origin cells,
+    /// as in the default: for K keys, 8^L cells with L = round(log8(K / 16)) and N×N
+    /// direction bins with N = round(√(K / 8^L)).
+    pub fn sized_for(&self, rays: usize) -> ClusterParams {
+        if !self.auto_size {
+            return *self;
+        }
+        let keys = (rays as f64 / AUTO_RAYS_PER_KEY as f64).max(1.0);
+        let level = (keys / 16.0).log(8.0).round().clamp(0.0, 7.0) as u32;
+        let cells = f64::from(1u32 << (3 * level));
+        let dir_bins = (keys / cells).sqrt().round().clamp(1.0, 64.0) as u32;
+        ClusterParams {
+            dir_bins,
+            origin_level: level,
+            ..*self
+        }
+    }
+
+    /// ε of these parameters: the mean solid angle of a direction bin, in steradians.
+    pub fn solid_angle(&self) -> f32 {
+        4.0 * std::f32::consts::PI / (self.dir_bins * self.dir_bins) as f32
+    }
+
     /// The grid size N whose bins cover at most the solid angle `epsilon` (steradians).
     pub fn dir_bins_for_solid_angle(epsilon: f32) -> u32 {
         ((4.0 * std::f32::consts::PI / epsilon).sqrt().ceil() as u32).clamp(1, 1 << 12)
@@ -267,6 +302,7 @@ mod tests {
             origin_level: 2,
             min_size: 16,
             max_size: 64,
+            auto_size: false,
         };
         let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         let mut seen = c.order.clone();
@@ -302,6 +338,7 @@ mod tests {
             origin_level: 1,
             min_size: 1,
             max_size: 1000,
+            auto_size: false,
         };
         let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         assert_eq!(c.clusters.len(), 2);
@@ -315,6 +352,34 @@ mod tests {
         assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 20).0);
         assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, 1 << 30).0);
         assert!(decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 30).0);
+    }
+
+    #[test]
+    fn automatic_sizing_keeps_about_a_thousand_rays_per_key() {
+        let auto = ClusterParams::default();
+        // 1 M rays: the measured default, 4×4 bins and 4³ cells.
+        let p = auto.sized_for(1 << 20);
+        assert_eq!((p.dir_bins, p.origin_level), (4, 2));
+        for rays in [1usize, 1000, 50_000, 300_000, 1 << 20, 5 << 20, 40 << 20] {
+            let p = auto.sized_for(rays);
+            let keys = (p.dir_bins * p.dir_bins) as f64 * f64::from(1u32 << (3 * p.origin_level));
+            let per_key = rays as f64 / keys;
+            assert!(
+                rays < 16 * AUTO_RAYS_PER_KEY || (per_key > 250.0 && per_key < 4100.0),
+                "{rays} rays: {p:?} gives {per_key:.0} rays per key"
+            );
+            assert_eq!((p.min_size, p.max_size), (auto.min_size, auto.max_size));
+        }
+        // Fewer rays, coarser keys; a wider ε never comes with finer cells.
+        let (few, many) = (auto.sized_for(100_000), auto.sized_for(4 << 20));
+        assert!(few.solid_angle() >= many.solid_angle() && few.origin_level <= many.origin_level);
+        assert!(auto.sized_for(10).dir_bins == 1 && auto.sized_for(10).origin_level == 0);
+        let fixed = ClusterParams {
+            auto_size: false,
+            dir_bins: 9,
+            ..auto
+        };
+        assert_eq!(fixed.sized_for(10), fixed);
     }
 
     #[test]

@@ -41,8 +41,8 @@ pub struct RayStats {
     pub node_tests: u64,
     /// Ray/triangle tests.
     pub tri_tests: u64,
-    /// BVH nodes fetched (one per node test per ray in per-ray traversal, one per node per
-    /// cluster in stream traversal).
+    /// Four-wide BVH nodes fetched (one per node visited per ray in per-ray traversal, one
+    /// per node per cluster in stream traversal).
     pub node_fetches: u64,
     /// Seconds computing keys, sorting and cutting clusters.
     pub cluster_s: f64,
@@ -50,6 +50,9 @@ pub struct RayStats {
     pub traverse_s: f64,
     /// Whether the rays were sorted into clusters (clustered mode), and why, per pass.
     pub sorted: Vec<(bool, String)>,
+    /// The key sizes the sorted passes used (direction bins, ε, origin level), per sorted
+    /// pass: chosen per depth from its ray count unless fixed on the command line.
+    pub cluster_params: Vec<crate::cluster::ClusterParams>,
     /// On the farm: where the traverse time went (send, worker trace, receive, wait).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub remote: Option<clustrace_common::trace::RemoteSplit>,

@@ -283,7 +283,10 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
         let workers = farm["workers"].as_array().expect("workers");
         assert_eq!(workers.len().to_string(), n, "{farm}");
         for w in workers {
-            assert!(w["tasks"].as_u64() > Some(0), "an idle worker: {farm}");
+            // Every worker traced: an accepted result, or one a backup had beaten.
+            let traced =
+                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0);
+            assert!(traced > 0, "an idle worker: {farm}");
             assert_eq!(w["state"], "left", "{farm}");
         }
         assert_eq!(farm["totals"]["rejected"], 0);

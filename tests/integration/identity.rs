@@ -36,12 +36,14 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         origin_level: 1,
         min_size: 1,
         max_size: 8,
+        auto_size: false,
     };
     let big = ClusterParams {
         dir_bins: 2,
         origin_level: 0,
         min_size: 256,
         max_size: 100_000,
+        auto_size: false,
     };
     let all = base.max_paths_in_flight;
     let variants = [

@@ -1,4 +1,5 @@
-//! The scene's bounding volume hierarchy: built by obvhs (PLOC BVH2 with reinsertion), then
+//! The scene's bounding volume hierarchy: built by obvhs (PLOC BVH2 with reinsertion),
+//! collapsed into four-wide nodes whose four child boxes are tested at once (`wide.rs`), and
 //! traversed by our own code so that every backend shares one traversal, one node test and
 //! one intersection routine, with counters.
 //!
@@ -11,26 +12,28 @@
 use std::time::Duration;
 
 use glam::{Vec3, Vec3A};
-use obvhs::{BvhBuildParams, bvh2::node::Bvh2Node, triangle::Triangle};
+use obvhs::{BvhBuildParams, triangle::Triangle};
 
 mod stream;
+mod wide;
 
 pub use stream::StreamScratch;
 
-use crate::intersect::ShearedRay;
 use crate::ray::{Hit, NO_HIT, Ray};
+use wide::{Node4, PreparedRay, WIDEN};
 
 /// Traversal work done, added up over any number of rays.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct TraceCounters {
     /// Rays traced.
     pub rays: u64,
-    /// BVH nodes whose box was tested.
+    /// Child boxes tested (a four-wide node test counts one per child it holds).
     pub node_tests: u64,
     /// Ray/triangle tests.
     pub tri_tests: u64,
-    /// BVH nodes fetched from memory: one per node test in per-ray traversal, one per node
-    /// and cluster in stream traversal (where one fetch serves all the cluster's rays).
+    /// Four-wide BVH nodes fetched from memory: one per node visited in per-ray traversal,
+    /// one per node and cluster in stream traversal (where one fetch serves all the
+    /// cluster's rays).
     pub node_fetches: u64,
 }
 
@@ -47,44 +50,44 @@ impl TraceCounters {
 /// γ(3) of pbrt-v4: the bound on the relative error of three float operations.
 const GAMMA3: f32 = 3.0 * f32::EPSILON * 0.5 / (1.0 - 3.0 * f32::EPSILON * 0.5);
 
-/// A BVH over the scene's triangles, with the triangles stored in leaf order.
+/// A four-wide BVH over the scene's triangles, with the triangles stored in leaf order.
 pub struct Bvh {
-    nodes: Vec<Bvh2Node>,
+    nodes: Vec<Node4>,
     /// Triangle vertices in leaf order.
     tris: Vec<[Vec3; 3]>,
     /// For each triangle in leaf order, its index in the scene.
     prim_ids: Vec<u32>,
 }
 
-/// The traversal stack: (node, entry distance) pairs, on the machine stack up to 64 deep,
-/// spilling to the heap only for deeper trees.
+/// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
+/// to 128 deep, spilling to the heap only for deeper trees.
 struct NodeStack {
-    small: [(u32, f32); 64],
+    small: [(u32, u16, f32); 128],
     len: usize,
-    spill: Vec<(u32, f32)>,
+    spill: Vec<(u32, u16, f32)>,
 }
 
 impl NodeStack {
     fn new() -> Self {
         NodeStack {
-            small: [(0, 0.0); 64],
+            small: [(0, 0, 0.0); 128],
             len: 0,
             spill: Vec::new(),
         }
     }
 
     #[inline(always)]
-    fn push(&mut self, node: u32, near: f32) {
+    fn push(&mut self, entry: (u32, u16, f32)) {
         if self.len < self.small.len() {
-            self.small[self.len] = (node, near);
+            self.small[self.len] = entry;
             self.len += 1;
         } else {
-            self.spill.push((node, near));
+            self.spill.push(entry);
         }
     }
 
     #[inline(always)]
-    fn pop(&mut self) -> Option<(u32, f32)> {
+    fn pop(&mut self) -> Option<(u32, u16, f32)> {
         if let Some(e) = self.spill.pop() {
             return Some(e);
         }
@@ -96,59 +99,14 @@ impl NodeStack {
     }
 }
 
-/// A ray with the quantities the node test needs, computed once.
-struct PreparedRay {
-    origin: Vec3,
-    inv_dir: Vec3,
-    /// Axes along which the direction is zero.
-    parallel: [bool; 3],
-    sheared: ShearedRay,
-}
-
-impl PreparedRay {
-    fn new(ray: &Ray) -> Self {
-        let d = ray.dir;
-        PreparedRay {
-            origin: ray.origin,
-            inv_dir: d.recip(),
-            parallel: [d.x == 0.0, d.y == 0.0, d.z == 0.0],
-            sheared: ShearedRay::new(ray),
-        }
-    }
-
-    /// Near distance of the ray's entry into `node`'s box, if it enters it within `[0, t_max]`.
-    ///
-    /// An axis the ray does not move along (zero direction component) is decided exactly:
-    /// the origin's coordinate is inside the slab (closed) or the box is missed. Computing it
-    /// through `1/0 = ±∞` instead gives `0 · ∞ = NaN` for an origin on the slab's plane, and
-    /// then `±∞` or NaN interval ends that cull a box the ray runs along (pbrt-v4's test has
-    /// that hole too).
-    #[inline(always)]
-    fn enter(&self, node: &Bvh2Node, t_max: f32) -> Option<f32> {
-        let lo = (Vec3::from(node.aabb.min) - self.origin) * self.inv_dir;
-        let hi = (Vec3::from(node.aabb.max) - self.origin) * self.inv_dir;
-        let mut t0 = 0.0f32;
-        let mut t1 = t_max;
-        for axis in 0..3 {
-            if self.parallel[axis] {
-                let o = self.origin[axis];
-                if o < node.aabb.min[axis] || o > node.aabb.max[axis] {
-                    return None;
-                }
-                continue;
-            }
-            let (a, b) = (lo[axis], hi[axis]);
-            let (near, far) = if a > b { (b, a) } else { (a, b) };
-            let far = far * (1.0 + 2.0 * GAMMA3);
-            if near > t0 {
-                t0 = near;
-            }
-            if far < t1 {
-                t1 = far;
-            }
-        }
-        // The best distance itself is widened too: a hit exactly at `t_max` is kept.
-        (t0 <= t1 * (1.0 + 2.0 * GAMMA3)).then_some(t0)
+/// obvhs' medium build with leaves of at most 4 triangles and a traversal cost of 1 (one
+/// four-wide node test against one watertight triangle test): on the 1 M-triangle benchmark
+/// scene 0.83 against 0.67–0.77 Mrays/s for obvhs' default of 8 and 3 (BENCHMARKS.md).
+fn leaf_params() -> BvhBuildParams {
+    BvhBuildParams {
+        max_prims_per_leaf: 4,
+        collapse_traversal_cost: 1.0,
+        ..BvhBuildParams::medium_build()
     }
 }
 
@@ -172,7 +130,7 @@ impl Bvh {
             .collect();
         let bvh2 = obvhs::bvh2::builder::build_bvh2_from_tris(
             &obvhs_tris,
-            BvhBuildParams::medium_build(),
+            leaf_params(),
             &mut Duration::default(),
         );
         let leaf_tris = bvh2
@@ -181,7 +139,7 @@ impl Bvh {
             .map(|&i| tris[i as usize])
             .collect();
         Bvh {
-            nodes: bvh2.nodes,
+            nodes: wide::collapse(&bvh2.nodes),
             tris: leaf_tris,
             prim_ids: bvh2.primitive_indices,
         }
@@ -194,7 +152,7 @@ impl Bvh {
 
     /// Bytes held by the nodes and the leaf-ordered triangles.
     pub fn memory_bytes(&self) -> usize {
-        self.nodes.len() * size_of::<Bvh2Node>()
+        self.nodes.len() * size_of::<Node4>()
             + self.tris.len() * size_of::<[Vec3; 3]>()
             + self.prim_ids.len() * size_of::<u32>()
     }
@@ -219,7 +177,7 @@ impl Bvh {
         best.prim != NO_HIT
     }
 
-    /// Depth-first traversal, nearer child first; `stop(best, prim)` ends it after a hit.
+    /// Depth-first traversal, nearest child first; `stop(best, prim)` ends it after a hit.
     #[inline(always)]
     fn traverse(
         &self,
@@ -229,22 +187,18 @@ impl Bvh {
         best: &mut Hit,
     ) {
         counters.rays += 1;
-        let Some(root) = self.nodes.first() else {
-            return;
-        };
-        let pr = PreparedRay::new(ray);
-        counters.node_tests += 1;
-        counters.node_fetches += 1;
-        if pr.enter(root, best.t).is_none() {
+        if self.nodes.is_empty() {
             return;
         }
+        let pr = PreparedRay::new(ray);
         let mut stack = NodeStack::new();
-        let mut current = 0u32;
+        // (child, leaf count): the root is inner node 0.
+        let mut current = (0u32, 0u16);
         loop {
-            let node = &self.nodes[current as usize];
-            if node.prim_count > 0 {
-                let first = node.first_index as usize;
-                for i in first..first + node.prim_count as usize {
+            let (child, count) = current;
+            if count > 0 {
+                let first = child as usize;
+                for i in first..first + count as usize {
                     counters.tri_tests += 1;
                     let [p0, p1, p2] = self.tris[i];
                     if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
@@ -258,32 +212,18 @@ impl Bvh {
                     }
                 }
             } else {
-                let left = node.first_index;
-                let right = left + 1;
-                counters.node_tests += 2;
-                counters.node_fetches += 2;
-                let tl = pr.enter(&self.nodes[left as usize], best.t);
-                let tr = pr.enter(&self.nodes[right as usize], best.t);
-                match (tl, tr) {
-                    (Some(a), Some(b)) => {
-                        let (near, far, far_t) = if b < a {
-                            (right, left, a)
-                        } else {
-                            (left, right, b)
-                        };
-                        stack.push(far, far_t);
-                        current = near;
-                        continue;
+                let node = &self.nodes[child as usize];
+                counters.node_fetches += 1;
+                counters.node_tests += u64::from(node.valid.count_ones());
+                let (mask, t0) = pr.enter4(node, best.t);
+                if mask != 0 {
+                    let nears = t0.to_array();
+                    let (order, n) = wide::lanes_by(mask, nears);
+                    for &lane in order[1..n].iter().rev() {
+                        stack.push((node.child[lane], node.count[lane], nears[lane]));
                     }
-                    (Some(_), None) => {
-                        current = left;
-                        continue;
-                    }
-                    (None, Some(_)) => {
-                        current = right;
-                        continue;
-                    }
-                    (None, None) => {}
+                    current = (node.child[order[0]], node.count[order[0]]);
+                    continue;
                 }
             }
             // Pop the next subtree that can still hold a hit no farther than the best one.
@@ -291,8 +231,8 @@ impl Bvh {
                 match stack.pop() {
                     // The same error margin as the node test: a near distance computed a few
                     // ulps too far must not cull a hit at the best distance.
-                    Some((next, near)) if near <= best.t * (1.0 + 2.0 * GAMMA3) => {
-                        current = next;
+                    Some((next, count, near)) if near <= best.t * WIDEN => {
+                        current = (next, count);
                         break;
                     }
                     Some(_) => {}
@@ -306,6 +246,7 @@ impl Bvh {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::intersect::ShearedRay;
     use crate::procedural::cornell_spheres;
     use crate::rng::PathKey;
 

@@ -6,13 +6,15 @@
 //! traversal, so the closest hit is exactly the per-ray one (tie rule included); only the
 //! order of visits changes, which the exactness of the tests makes irrelevant.
 //!
-//! Children are visited nearer-first along the cluster's mean direction. Active-ray lists
-//! live in one arena: a stack entry names its parent's list, and popping an entry truncates
-//! the arena to that list's end (everything beyond belongs to finished subtrees).
+//! At a node each live ray is tested against the node's four child boxes at once, and each
+//! entered child gets the list of its rays. Children are visited nearer-first along the
+//! cluster's mean direction. The lists live in one arena: a stack entry names its child's
+//! list, the lists of one node's children are appended farthest first, and popping an entry
+//! truncates the arena to that list's end (everything beyond belongs to finished subtrees).
 
 use glam::Vec3;
 
-use super::{Bvh, PreparedRay, TraceCounters};
+use super::{Bvh, PreparedRay, TraceCounters, wide};
 use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -22,7 +24,10 @@ pub struct StreamScratch {
     best: Vec<Hit>,
     done: Vec<bool>,
     arena: Vec<u32>,
-    stack: Vec<(u32, u32, u32)>,
+    /// The entered-lane mask of each ray of the list being filtered.
+    masks: Vec<u8>,
+    /// (child, leaf count, list start, list length)
+    stack: Vec<(u32, u16, u32, u32)>,
 }
 
 impl Bvh {
@@ -88,35 +93,19 @@ impl Bvh {
             return;
         }
         s.arena.extend(0..n as u32);
-        // (node, parent list start, parent list length)
-        s.stack.push((0, 0, n as u32));
-        while let Some((node_index, start, len)) = s.stack.pop() {
+        s.stack.push((0, 0, 0, n as u32));
+        while let Some((child, count, start, len)) = s.stack.pop() {
             let (start, len) = (start as usize, len as usize);
             s.arena.truncate(start + len);
-            let node = &self.nodes[node_index as usize];
-            counters.node_fetches += 1;
-            // Filter the parent's rays through this node's box.
-            let list_start = s.arena.len();
-            for k in start..start + len {
-                let i = s.arena[k] as usize;
-                if s.done[i] {
-                    continue;
-                }
-                counters.node_tests += 1;
-                if s.prepared[i].enter(node, s.best[i].t).is_some() {
-                    s.arena.push(i as u32);
-                }
-            }
-            let list_len = s.arena.len() - list_start;
-            if list_len == 0 {
-                continue;
-            }
-            if node.prim_count > 0 {
-                let first = node.first_index as usize;
-                for k in list_start..list_start + list_len {
+            if count > 0 {
+                let first = child as usize;
+                for k in start..start + len {
                     let i = s.arena[k] as usize;
+                    if s.done[i] {
+                        continue;
+                    }
                     let best = &mut s.best[i];
-                    for j in first..first + node.prim_count as usize {
+                    for j in first..first + count as usize {
                         counters.tri_tests += 1;
                         let [p0, p1, p2] = self.tris[j];
                         if let Some((t, u, v)) = s.prepared[i].sheared.intersect(p0, p1, p2, best.t)
@@ -132,20 +121,42 @@ impl Bvh {
                         }
                     }
                 }
-            } else {
-                let left = node.first_index;
-                let right = left + 1;
-                let centre = |i: u32| {
-                    let b = &self.nodes[i as usize].aabb;
-                    (Vec3::from(b.min) + Vec3::from(b.max)).dot(mean)
-                };
-                let (near, far) = if centre(right) < centre(left) {
-                    (right, left)
+                continue;
+            }
+            let node = &self.nodes[child as usize];
+            counters.node_fetches += 1;
+            // Filter the list's rays through the four child boxes at once.
+            s.masks.clear();
+            let mut entered = 0u32;
+            for k in start..start + len {
+                let i = s.arena[k] as usize;
+                let mask = if s.done[i] {
+                    0
                 } else {
-                    (left, right)
+                    counters.node_tests += u64::from(node.valid.count_ones());
+                    s.prepared[i].enter4(node, s.best[i].t).0
                 };
-                s.stack.push((far, list_start as u32, list_len as u32));
-                s.stack.push((near, list_start as u32, list_len as u32));
+                entered |= mask;
+                s.masks.push(mask as u8);
+            }
+            // Children's lists are appended farthest first along the cluster's mean
+            // direction, so the nearest is on top of the stack and at the arena's end.
+            let (lanes, m) = wide::lanes_by(entered, (-node.centre_dot(mean)).to_array());
+            for &lane in &lanes[..m] {
+                let list_start = s.arena.len();
+                for k in 0..len {
+                    if s.masks[k] >> lane & 1 == 1 {
+                        let ray = s.arena[start + k];
+                        s.arena.push(ray);
+                    }
+                }
+                let list_len = s.arena.len() - list_start;
+                s.stack.push((
+                    node.child[lane],
+                    node.count[lane],
+                    list_start as u32,
+                    list_len as u32,
+                ));
             }
         }
     }

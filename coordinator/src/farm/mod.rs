@@ -192,6 +192,9 @@ pub struct WorkerStats {
     pub busy_s: f64,
     /// Its leases that expired.
     pub lease_expiries: u64,
+    /// Its results dropped because another worker's result for the task came first (or its
+    /// lease had expired): work it did that a backup made useless.
+    pub late_or_duplicate: u64,
     /// Its results that failed the checks.
     pub rejected: u64,
     /// Tasks it reported it could not trace.
@@ -549,7 +552,12 @@ impl Farm {
                 requeue(&mut st, lease.task);
                 self.note_failure(&mut st, id);
             }
-            _ => st.totals.late_or_duplicate += 1,
+            _ => {
+                st.totals.late_or_duplicate += 1;
+                if let Some(w) = st.workers.get_mut(&id) {
+                    w.stats.late_or_duplicate += 1;
+                }
+            }
         }
         self.dispatch(&mut st);
     }

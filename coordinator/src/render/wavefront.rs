@@ -64,7 +64,9 @@ fn order_rays(
         );
         stats.sorted.push((sort, why.to_string()));
         if sort {
-            return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &settings.cluster);
+            let params = settings.cluster.sized_for(ids.len());
+            stats.cluster_params.push(params);
+            return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &params);
         }
     }
     Clustering {
