@@ -87,17 +87,21 @@ impl Mesh {
     }
 
     /// Adds a UV sphere of `rings`×`segments` quads (two triangles each) with smooth normals.
+    /// It is closed: the seam's last column repeats the first one's positions bit for bit
+    /// (φ = 2π is computed as φ = 0) and each pole's vertices coincide exactly (sin θ = 0),
+    /// so the watertight triangle test lets no ray through.
     pub fn sphere(&mut self, center: Vec3, radius: f32, rings: u32, segments: u32) {
         let base = self.positions.len() as u32;
         for r in 0..=rings {
             let theta = std::f32::consts::PI * r as f32 / rings as f32;
+            let (sin_t, cos_t) = match r {
+                0 => (0.0, 1.0),
+                _ if r == rings => (0.0, -1.0),
+                _ => theta.sin_cos(),
+            };
             for s in 0..=segments {
-                let phi = 2.0 * std::f32::consts::PI * s as f32 / segments as f32;
-                let n = Vec3::new(
-                    theta.sin() * phi.cos(),
-                    theta.cos(),
-                    theta.sin() * phi.sin(),
-                );
+                let phi = 2.0 * std::f32::consts::PI * (s % segments) as f32 / segments as f32;
+                let n = Vec3::new(sin_t * phi.cos(), cos_t, sin_t * phi.sin());
                 self.positions.push(center + n * radius);
                 self.normals.push(n);
             }
@@ -135,12 +139,14 @@ fn diffuse(name: &str, color: Vec3) -> Material {
 }
 
 impl SceneBuilder {
-    fn mesh(&mut self, material: u32) -> &mut Mesh {
+    /// A new, empty mesh of `material`, to fill.
+    pub fn mesh(&mut self, material: u32) -> &mut Mesh {
         self.meshes.push(Mesh::new(material));
         self.meshes.last_mut().expect("just pushed")
     }
 
-    fn material(&mut self, m: Material) -> u32 {
+    /// Adds a material; returns its index.
+    pub fn material(&mut self, m: Material) -> u32 {
         self.materials.push(m);
         (self.materials.len() - 1) as u32
     }

@@ -77,12 +77,24 @@ pub fn uniform_triangle(u: [f32; 2]) -> (f32, f32) {
 }
 
 /// The power heuristic (β = 2) weight of a strategy with pdf `f` against one with pdf `g`.
+/// The pdfs are scaled by the larger before squaring, so that the two weights of a sample
+/// sum to one even where a square would overflow (pdfs above 1.8e19) or underflow (below
+/// 1e-19); an infinite pdf (a delta strategy) takes the whole weight, two share it.
 pub fn power_heuristic(f: f32, g: f32) -> f32 {
-    let (f2, g2) = (f * f, g * g);
-    if f2.is_infinite() {
-        return 1.0;
+    let m = f.max(g);
+    if m.is_nan() || m <= 0.0 {
+        return 0.0;
     }
-    if f2 + g2 == 0.0 { 0.0 } else { f2 / (f2 + g2) }
+    if m.is_infinite() {
+        return match (f.is_infinite(), g.is_infinite()) {
+            (true, true) => 0.5,
+            (true, false) => 1.0,
+            _ => 0.0,
+        };
+    }
+    let (a, b) = (f / m, g / m);
+    let (a2, b2) = (a * a, b * b);
+    a2 / (a2 + b2)
 }
 
 /// Walker's alias table: O(1) sampling of an index with probability proportional to a weight.
@@ -166,6 +178,47 @@ pub fn triangle_area(a: Vec3, b: Vec3, c: Vec3) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Over pdfs from 1e-38 to 3e38, zero and infinity, in random pairs: the two weights of a
+    /// sample sum to one (where either pdf is positive), each lies in [0, 1].
+    #[test]
+    fn mis_weights_of_two_strategies_sum_to_one() {
+        let special = [
+            0.0f32,
+            1e-38,
+            1e-20,
+            1e-19,
+            1.0,
+            1e19,
+            2e19,
+            3e38,
+            f32::INFINITY,
+        ];
+        let mut pairs: Vec<(f32, f32)> = special
+            .iter()
+            .flat_map(|&a| special.iter().map(move |&b| (a, b)))
+            .collect();
+        for i in 0..100_000u32 {
+            let k = crate::rng::PathKey::new(9, i, 0);
+            let pdf = |d: u32| 10f32.powf(k.uniform(0, d) * 76.0 - 38.0);
+            pairs.push((pdf(0), pdf(1)));
+        }
+        for (f, g) in pairs {
+            if f <= 0.0 && g <= 0.0 {
+                assert_eq!(power_heuristic(f, g), 0.0);
+                continue;
+            }
+            let (wf, wg) = (power_heuristic(f, g), power_heuristic(g, f));
+            assert!(
+                (0.0..=1.0).contains(&wf) && (0.0..=1.0).contains(&wg),
+                "{f} {g}"
+            );
+            assert!(
+                (wf + wg - 1.0).abs() <= 1e-6,
+                "pdfs {f} and {g}: weights {wf} + {wg}"
+            );
+        }
+    }
 
     #[test]
     fn alias_table_draws_in_proportion() {

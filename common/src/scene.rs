@@ -104,6 +104,20 @@ impl Scene {
         }
     }
 
+    /// How finely float32 resolves the scene where it lies: the spacing of float32 values
+    /// at the scene's farthest coordinate from the origin, over the scene's largest extent.
+    /// `None` for an empty or point-sized scene.
+    pub fn relative_resolution(&self) -> Option<f32> {
+        let (lo, hi) = self.bounds();
+        let extent = (hi - lo).max_element();
+        if extent <= 0.0 || !extent.is_finite() {
+            return None;
+        }
+        let far = lo.abs().max(hi.abs()).max_element();
+        let spacing = f32::from_bits(far.to_bits() + 1) - far;
+        Some(spacing / extent)
+    }
+
     /// The unit geometric normal of triangle `prim` (zero for a degenerate triangle).
     pub fn geometric_normal(&self, prim: u32) -> Vec3 {
         let [a, b, c] = self.positions[prim as usize];

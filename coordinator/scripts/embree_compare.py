@@ -52,14 +52,14 @@ def main(directory):
                 "scene": name,
                 "rays": int(len(rays)),
                 "triangles": int(meta["triangles"]),
-                "ours_mrays_per_s": meta["ours_bvh2_mrays_per_s"],
+                "ours_mrays_per_s": meta["ours_mrays_per_s"],
                 "embree_mrays_per_s": len(rays) / trace_s / 1e6,
                 "embree_build_s": build_s,
                 "hit_miss_disagreements": hit_mismatch,
                 "t_rel_diff_above_1e-4": int(np.sum(rel > 1e-4)),
             }
         )
-    print("| scene | triangles | rays | ours BVH2 Mrays/s | Embree Mrays/s | Embree build s | hit/miss differ | t differs > 1e-4 |")
+    print("| scene | triangles | rays | ours BVH4 Mrays/s | Embree Mrays/s | Embree build s | hit/miss differ | t differs > 1e-4 |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(

@@ -20,7 +20,7 @@ use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::farm::job::{FarmJob, render_on_farm};
 use crate::farm::service::TlsFiles;
 use crate::farm::{FarmConfig, Schedule};
-use crate::render::{self, Mode, Prepared, RenderSettings};
+use crate::render::{self, LightSampling, Mode, Prepared, RenderSettings};
 
 /// Distributed path tracer with deferred, clustered tracing of secondary rays.
 #[derive(Debug, Parser)]
@@ -39,7 +39,7 @@ pub enum Command {
     /// Write one of the built-in scenes as a glTF file.
     Scene(SceneArgs),
     /// Run the benchmark: classic vs wavefront vs clustered on the same rays and BVH.
-    Bench(crate::bench::BenchArgs),
+    Bench(Box<crate::bench::BenchArgs>),
     /// Check that a coordinator answers on URL (exit 0) or not (exit 1): the container
     /// health probe.
     Probe {
@@ -98,7 +98,7 @@ pub struct RenderArgs {
     pub cluster: ClusterArgs,
     /// Clustered mode: traverse each cluster ray by ray (per-ray) or as one ray stream that
     /// fetches each BVH node once per cluster (stream). Never changes the image.
-    #[arg(long, value_parser = parse_traversal, default_value = "per-ray")]
+    #[arg(long, value_parser = parse_traversal, default_value = "stream")]
     #[serde(skip)]
     pub traversal: TraversalArg,
     /// Clustered mode: sort every depth's rays (always), or only where it is expected to pay
@@ -109,6 +109,12 @@ pub struct RenderArgs {
     /// Most paths in flight per pass (bounds memory; never changes the image).
     #[arg(long, default_value_t = 1 << 20)]
     pub paths_in_flight: usize,
+    /// How direct light is estimated: mis (light and BSDF sampling, power heuristic), nee
+    /// (light sampling only) or bsdf (BSDF sampling only). All are unbiased: the images
+    /// agree within noise.
+    #[arg(long, value_enum, default_value_t = LightSampling::Mis)]
+    #[serde(default)]
+    pub light_sampling: LightSampling,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -322,6 +328,7 @@ impl RenderArgs {
             max_paths_in_flight: self.paths_in_flight,
             traversal: self.traversal.0,
             cluster_policy: self.cluster_policy,
+            light_sampling: self.light_sampling,
             ..RenderSettings::default()
         }
     }

@@ -103,3 +103,47 @@ fn ggx_under_uniform_light_never_gains_energy() {
         );
     }
 }
+
+/// Light sampling only, BSDF sampling only and MIS are three unbiased estimators of the same
+/// image: on the Cornell box their means agree within 2 %, and each is within noise of MIS
+/// (relative RMSE against MIS at most 1.5 times the larger of the two's own noise).
+#[test]
+fn nee_only_bsdf_only_and_mis_renders_agree_within_noise() {
+    use clustrace_coordinator::bench::convergence::image_error;
+    use clustrace_coordinator::render::LightSampling;
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    let render = |light_sampling, seed| {
+        let settings = RenderSettings {
+            width: 16,
+            height: 16,
+            spp: 512,
+            max_depth: 5,
+            seed,
+            light_sampling,
+            ..RenderSettings::default()
+        };
+        render_film(&prepared, &settings, 2).0.pixels()
+    };
+    let mean = |px: &[[f32; 4]]| {
+        px.iter()
+            .map(|p| f64::from(p[0] + p[1] + p[2]))
+            .sum::<f64>()
+            / (3 * px.len()) as f64
+    };
+    let mis = render(LightSampling::Mis, 0);
+    let mis_noise = image_error(&render(LightSampling::Mis, 1), &mis).rel_rmse;
+    for strategy in [LightSampling::Nee, LightSampling::Bsdf] {
+        let img = render(strategy, 2);
+        let own_noise = image_error(&render(strategy, 3), &img).rel_rmse;
+        let (m, m_mis) = (mean(&img), mean(&mis));
+        assert!(
+            (m - m_mis).abs() < 0.02 * m_mis,
+            "{strategy:?}: mean {m:.4} against MIS {m_mis:.4}"
+        );
+        let e = image_error(&img, &mis).rel_rmse;
+        assert!(
+            e < 1.5 * own_noise.max(mis_noise),
+            "{strategy:?}: {e:.4} from MIS, noise {own_noise:.4} (MIS {mis_noise:.4})"
+        );
+    }
+}

@@ -2,6 +2,7 @@
 
 mod bad_input;
 mod bundled_scene;
+mod convergence;
 mod deploy;
 mod farm;
 mod farm_protocol;
@@ -9,3 +10,4 @@ mod furnace;
 mod identity;
 mod lights;
 mod shared_scenes;
+mod stability;

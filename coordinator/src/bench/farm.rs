@@ -96,13 +96,15 @@ fn cpu_seconds() -> f64 {
     (tick(11) + tick(12)) / 100.0
 }
 
-struct Sample {
-    out: RenderOutput,
-    farm: Option<FarmStats>,
-    cpu_s: f64,
+/// One render and what it cost.
+pub(super) struct Sample {
+    pub out: RenderOutput,
+    pub farm: Option<FarmStats>,
+    pub cpu_s: f64,
 }
 
-fn render_once(
+/// Renders once in process (`workers` = None) or on a farm of (workers, threads each).
+pub(super) fn render_once(
     prepared: &Arc<Prepared>,
     settings: &RenderSettings,
     workers: Option<(usize, usize)>,

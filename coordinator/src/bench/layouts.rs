@@ -1,4 +1,4 @@
-//! BVH layouts compared on the same rays: our BVH2 traversal (the one every backend uses),
+//! BVH layouts compared on the same rays: our four-wide BVH traversal (the one every backend uses),
 //! obvhs' own BVH2 traversal and obvhs' CWBVH (8-wide compressed nodes, SIMD node tests),
 //! each calling our watertight triangle test, one thread, the same depth-1 rays.
 
@@ -28,8 +28,8 @@ use crate::render::Prepared;
 pub struct LayoutResult {
     /// Rays traced per layout.
     pub rays: usize,
-    /// Our BVH2 traversal, Mrays/s.
-    pub ours_bvh2_mrays_per_s: f64,
+    /// Our four-wide BVH traversal, Mrays/s.
+    pub ours_mrays_per_s: f64,
     /// obvhs `Bvh2::ray_traverse`, Mrays/s.
     pub obvhs_bvh2_mrays_per_s: f64,
     /// obvhs `CwBvh::ray_traverse`, Mrays/s.
@@ -39,9 +39,9 @@ pub struct LayoutResult {
     /// Rays whose hit distance differs between our traversal and the CWBVH's (obvhs culls
     /// with a strict `<` and no error margin, so grazing hits may differ).
     pub cwbvh_disagreements: usize,
-    /// Our BVH2, per ray, the rays in cluster order (sorting alone), Mrays/s.
+    /// Our BVH4, per ray, the rays in cluster order (sorting alone), Mrays/s.
     pub sorted_per_ray_mrays_per_s: f64,
-    /// Our BVH2, ray streams of the clusters, Mrays/s.
+    /// Our BVH4, ray streams of the clusters, Mrays/s.
     pub sorted_stream_mrays_per_s: f64,
     /// Clusters of the rays with the benchmark's clustering parameters.
     pub clusters: usize,
@@ -121,9 +121,9 @@ pub fn compare(
         .iter()
         .map(|r| prepared.bvh.closest(r, &mut counters).t)
         .collect();
-    let ours_bvh2 = mrays_per_s(rays.len(), start);
+    let ours_wide = mrays_per_s(rays.len(), start);
     if let Some(prefix) = dump {
-        dump_rays(prefix, &prepared.scene.positions, &rays, &ours, ours_bvh2)?;
+        dump_rays(prefix, &prepared.scene.positions, &rays, &ours, ours_wide)?;
     }
 
     let intersect = |indices: &[u32], ray: &ObvhsRay, id: usize| {
@@ -200,7 +200,7 @@ pub fn compare(
         per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
         cluster_s,
         rays: rays.len(),
-        ours_bvh2_mrays_per_s: ours_bvh2,
+        ours_mrays_per_s: ours_wide,
         obvhs_bvh2_mrays_per_s: obvhs_bvh2,
         obvhs_cwbvh_mrays_per_s: obvhs_cwbvh,
         cwbvh_build_s,
@@ -241,7 +241,7 @@ fn dump_rays(
             .flat_map(|r| r.origin.to_array().into_iter().chain(r.dir.to_array())),
     )?;
     write("t.f32", &mut t.iter().copied())?;
-    let json = serde_json::json!({"rays": rays.len(), "triangles": tris.len(), "ours_bvh2_mrays_per_s": mrays_per_s});
+    let json = serde_json::json!({"rays": rays.len(), "triangles": tris.len(), "ours_mrays_per_s": mrays_per_s});
     let path = prefix.with_extension("json");
     std::fs::write(&path, json.to_string())
         .with_context(|| format!("cannot write {}", path.display()))

@@ -11,10 +11,11 @@
 //! sorted against streamed, single-threaded ([`layouts`]).
 //!
 //! Scenes: the Cornell box and the Cornell box filled with spheres at about 10 k, 1 M and
-//! 5 M triangles (`--quick`: 10 k and 100 k, smaller images, 100 k rays), generated here,
+//! 5 M triangles (`--huge`: and 20 M; `--quick`: 10 k and 100 k, smaller images, 100 k rays), generated here,
 //! and the largest real model of `--shared` (MetalRoughSpheresNoTextures, 1 M triangles)
 //! when it is there.
 
+pub mod convergence;
 pub mod farm;
 mod layouts;
 
@@ -37,12 +38,26 @@ use clustrace_common::trace::Traversal;
 
 use crate::cluster::ClusterPolicy;
 
+/// The other benchmarks of `clustrace bench`.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum BenchWhat {
+    /// Run time against error: renders at 1, 2, 4, … spp in each mode against a reference
+    /// (convergence.json, .csv, .md and a log-log plot convergence.svg).
+    Convergence(convergence::ConvergenceArgs),
+}
+
 /// Options of `clustrace bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
+    /// Another benchmark instead of the tracing one.
+    #[command(subcommand)]
+    pub what: Option<BenchWhat>,
     /// Small scenes and images, for CI (a minute or so).
     #[arg(long)]
     pub quick: bool,
+    /// Add the 20 M-triangle scene (about 9 GB resident; a few minutes more).
+    #[arg(long)]
+    pub huge: bool,
     /// Directory for bench.json and bench.md.
     #[arg(long, default_value = "bench-results")]
     pub out: PathBuf,
@@ -204,6 +219,12 @@ fn bench_scene(
             Traversal::PerRay,
             ClusterPolicy::Auto,
         ),
+        (
+            "clustered-auto-stream",
+            Mode::Clustered,
+            Traversal::Stream,
+            ClusterPolicy::Auto,
+        ),
     ];
     let configs = if rays_only {
         &all_configs[..0]
@@ -296,21 +317,21 @@ fn markdown(report: &BenchReport) -> String {
             ));
         }
     }
-    md.push_str("\nBVH layouts, same depth-1 rays, one thread, our watertight triangle test in each:\n\n| scene | rays | ours BVH2 Mrays/s | obvhs BVH2 Mrays/s | obvhs CWBVH Mrays/s | CWBVH build s | t differs (ours vs CWBVH) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    md.push_str("\nBVH layouts, same depth-1 rays, one thread, our watertight triangle test in each:\n\n| scene | rays | ours BVH4 Mrays/s | obvhs BVH2 Mrays/s | obvhs CWBVH Mrays/s | CWBVH build s | t differs (ours vs CWBVH) |\n|---|---:|---:|---:|---:|---:|---:|\n");
     for s in &report.scenes {
         let l = &s.layouts;
         md.push_str(&format!(
             "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {} |\n",
             s.scene,
             l.rays,
-            l.ours_bvh2_mrays_per_s,
+            l.ours_mrays_per_s,
             l.obvhs_bvh2_mrays_per_s,
             l.obvhs_cwbvh_mrays_per_s,
             l.cwbvh_build_s,
             l.cwbvh_disagreements
         ));
     }
-    md.push_str("\nSorting and streaming, the same depth-1 rays, one thread, our BVH2:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    md.push_str("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for s in &report.scenes {
         let l = &s.layouts;
         md.push_str(&format!(
@@ -319,7 +340,7 @@ fn markdown(report: &BenchReport) -> String {
             l.rays,
             l.clusters,
             l.cluster_s,
-            l.ours_bvh2_mrays_per_s,
+            l.ours_mrays_per_s,
             l.sorted_per_ray_mrays_per_s,
             l.sorted_stream_mrays_per_s,
             l.per_ray_node_tests_per_ray,
@@ -357,6 +378,9 @@ fn markdown(report: &BenchReport) -> String {
 
 /// Runs the benchmark.
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if let Some(BenchWhat::Convergence(c)) = &args.what {
+        return convergence::run(c);
+    }
     if args.farm {
         return farm::run(args);
     }
@@ -378,10 +402,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "cornell-box".into(),
         Box::new(|| Ok(procedural::cornell_box().to_scene())),
     )];
-    let sizes: &[usize] = if args.quick {
-        &[10_000, 100_000]
-    } else {
-        &[10_000, 1_000_000, 5_000_000]
+    let sizes: &[usize] = match (args.quick, args.huge) {
+        (true, _) => &[10_000, 100_000],
+        (false, false) => &[10_000, 1_000_000, 5_000_000],
+        (false, true) => &[10_000, 1_000_000, 5_000_000, 20_000_000],
     };
     for &n in sizes {
         scenes.push((

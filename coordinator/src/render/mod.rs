@@ -26,6 +26,7 @@ use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
 
 use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::stats::RenderStats;
+pub use path::LightSampling;
 use path::ShadingContext;
 
 /// Which loop renders.
@@ -84,6 +85,8 @@ pub struct RenderSettings {
     pub chunk_size: u32,
     /// Most paths in flight in one pass.
     pub max_paths_in_flight: usize,
+    /// How direct light is estimated.
+    pub light_sampling: LightSampling,
 }
 
 impl Default for RenderSettings {
@@ -99,10 +102,11 @@ impl Default for RenderSettings {
             background: Vec3::ZERO,
             rr_depth: 3,
             cluster: ClusterParams::default(),
-            traversal: Traversal::PerRay,
+            traversal: Traversal::Stream,
             cluster_policy: ClusterPolicy::Auto,
             chunk_size: 256,
             max_paths_in_flight: 1 << 20,
+            light_sampling: LightSampling::Mis,
         }
     }
 }
@@ -166,6 +170,14 @@ pub enum RenderError {
     Trace(#[from] TraceError),
 }
 
+/// The coarsest float32 spacing, relative to the scene's size, at which a scene still renders
+/// the image it renders at the origin. Measured on the Cornell box (2 units wide, 32×32,
+/// 256 spp, same seed), as relative RMSE from the image at home against 0.40 between two
+/// seeds at home: moved 1e4 units (spacing 1/2048 of its size) 0.09, 3e4 (1/1024) 0.16,
+/// 1e5 (1/256) 0.61 with a mean bias of −0.066, so 1e5 is refused
+/// (`tests/integration/stability.rs`).
+pub const MIN_RELATIVE_RESOLUTION: f32 = 1.0 / 1024.0;
+
 impl RenderSettings {
     /// Checks ranges before any work starts.
     pub fn validate(&self, scene: &Scene) -> Result<(), SettingsError> {
@@ -207,6 +219,20 @@ impl RenderSettings {
                 "cluster parameters: direction bins >= 1, origin level <= 10, max size >= 1".into(),
             );
         }
+        if let Some(r) = scene.relative_resolution()
+            && r > MIN_RELATIVE_RESOLUTION
+        {
+            let (lo, hi) = scene.bounds();
+            return bad(format!(
+                "the scene lies {:.3e} units from the origin but spans only {:.3e}: float32 \
+                 resolves 1/{:.0} of its size there, and at least 1/{:.0} is needed for a \
+                 faithful image; move the scene nearer the origin (or scale it up)",
+                lo.abs().max(hi.abs()).max_element(),
+                (hi - lo).max_element(),
+                1.0 / r,
+                1.0 / MIN_RELATIVE_RESOLUTION
+            ));
+        }
         if self.max_paths_in_flight == 0 {
             return bad("paths in flight must be at least 1".into());
         }
@@ -247,6 +273,7 @@ pub fn render(
         rr_depth: settings.rr_depth,
         background: settings.background,
         seed: settings.seed,
+        light_sampling: settings.light_sampling,
     };
     let pixels = u64::from(settings.width) * u64::from(settings.height);
     let total = pixels * u64::from(settings.spp);

@@ -18,6 +18,32 @@ use clustrace_common::rng::{PathKey, dim};
 use clustrace_common::sampling::{Frame, power_heuristic};
 use clustrace_common::scene::Scene;
 
+/// How direct light is estimated. Every strategy is unbiased, so their images agree within
+/// noise; MIS (the default) is the one with the least noise on most scenes.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum LightSampling {
+    /// Light sampling and BSDF sampling, weighted by the power heuristic.
+    #[default]
+    Mis,
+    /// Light sampling only (next-event estimation); emission found by BSDF sampling is
+    /// ignored after the camera ray.
+    Nee,
+    /// BSDF sampling only: emitters count when a path hits them; only lights that BSDF
+    /// sampling cannot hit (punctual lights) are sampled.
+    Bsdf,
+}
+
 /// The state of one path between stages; `path id` is its index in the pass.
 #[derive(Clone, Copy, Debug)]
 pub struct PathState {
@@ -66,6 +92,8 @@ pub struct ShadingContext<'a> {
     pub background: Vec3,
     /// The seed.
     pub seed: u64,
+    /// How direct light is estimated.
+    pub light_sampling: LightSampling,
 }
 
 impl ShadingContext<'_> {
@@ -111,13 +139,22 @@ impl ShadingContext<'_> {
         // Emission, weighted against light sampling unless seen from the camera.
         let front = wo_world.dot(hp.ng) > 0.0;
         if hp.surface.emission != Vec3::ZERO && (front || hp.double_sided) {
-            let weight = if depth == 0 {
-                1.0
-            } else {
-                let light_pdf =
-                    self.lights
-                        .pdf_triangle(hit.prim, hit.t, wo_world.dot(hp.ng).abs());
-                power_heuristic(state.bsdf_pdf, light_pdf)
+            let weight = match self.light_sampling {
+                _ if depth == 0 => 1.0,
+                LightSampling::Mis => {
+                    let light_pdf =
+                        self.lights
+                            .pdf_triangle(hit.prim, hit.t, wo_world.dot(hp.ng).abs());
+                    power_heuristic(state.bsdf_pdf, light_pdf)
+                }
+                // An emitter light sampling can never pick (zero pdf) keeps its emission.
+                LightSampling::Nee => {
+                    let light_pdf =
+                        self.lights
+                            .pdf_triangle(hit.prim, hit.t, wo_world.dot(hp.ng).abs());
+                    if light_pdf > 0.0 { 0.0 } else { 1.0 }
+                }
+                LightSampling::Bsdf => 1.0,
             };
             state.radiance += state.throughput * hp.surface.emission * weight;
         }
@@ -146,10 +183,11 @@ impl ShadingContext<'_> {
             let wi = frame.to_local(ls.wi);
             let f = bsdf.eval(wo, wi) * wi.z.abs();
             if f != Vec3::ZERO && ls.pdf > 0.0 {
-                let weight = if ls.is_delta {
-                    1.0
-                } else {
-                    power_heuristic(ls.pdf, bsdf.pdf(wo, wi))
+                let weight = match self.light_sampling {
+                    _ if ls.is_delta => 1.0,
+                    LightSampling::Mis => power_heuristic(ls.pdf, bsdf.pdf(wo, wi)),
+                    LightSampling::Nee => 1.0,
+                    LightSampling::Bsdf => 0.0,
                 };
                 let contribution = state.throughput * f * ls.li * (weight / ls.pdf);
                 if contribution != Vec3::ZERO {
