@@ -421,4 +421,60 @@ mod tests {
             }
         }
     }
+
+    /// Roughness 0 (α = 1e-3) and 1, dielectric and metal, outgoing directions at 89.9° from
+    /// the normal: every sample's value, pdf and weight are finite, the sampled pdf equals the
+    /// evaluated one, and evaluation on random directions is finite and non-negative; at
+    /// roughness 0.5 and 1 the samples also follow the pdf at 89.9° (χ²).
+    #[test]
+    fn grazing_and_extreme_roughness_stay_finite_and_consistent() {
+        let grazing = 89.9f32.to_radians().cos();
+        for &(metallic, roughness) in &[(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
+            let bsdf = Bsdf::new(&surface(0.9, metallic, roughness));
+            for &cos_o in &[grazing, 0.5, 1.0] {
+                let wo = spherical_direction(cos_o, 0.4);
+                for i in 0..20_000 {
+                    let [a, b, c] = r2(i);
+                    if let Some(smp) = bsdf.sample(wo, a, [b, c]) {
+                        let w = smp.f * smp.wi.z.abs() / smp.pdf;
+                        assert!(
+                            smp.pdf > 0.0 && smp.pdf.is_finite() && w.is_finite(),
+                            "metallic {metallic} roughness {roughness} cos {cos_o}: {smp:?}"
+                        );
+                        let pdf = bsdf.pdf(wo, smp.wi);
+                        assert!(
+                            (smp.pdf - pdf).abs() <= 1e-3 * smp.pdf,
+                            "sampled pdf {} against {pdf}",
+                            smp.pdf
+                        );
+                    }
+                    let wi = spherical_direction(2.0 * c - 1.0, 6.2 * a);
+                    let f = bsdf.eval(wo, wi);
+                    assert!(f.is_finite() && f.min_element() >= 0.0, "{f}");
+                    assert!(bsdf.pdf(wo, wi).is_finite());
+                }
+            }
+        }
+        for &(metallic, roughness) in &[(0.0, 1.0), (1.0, 0.5), (0.0, 0.5)] {
+            let bsdf = Bsdf::new(&surface(0.8, metallic, roughness));
+            let wo = spherical_direction(grazing, 0.7);
+            let p = chi2_test(
+                |i| {
+                    let i = u64::from(i);
+                    bsdf.sample(
+                        wo,
+                        hash_uniform(i, 3),
+                        [hash_uniform(i, 4), hash_uniform(i, 5)],
+                    )
+                    .map(|s| s.wi)
+                },
+                |wi| bsdf.pdf(wo, wi),
+                400_000,
+            );
+            assert!(
+                p > 1e-3,
+                "metallic {metallic} roughness {roughness} at 89.9°: p-value {p}"
+            );
+        }
+    }
 }

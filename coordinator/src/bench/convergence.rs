@@ -166,6 +166,11 @@ pub struct Point {
     pub seconds: f64,
     /// Its error against the reference.
     pub error: ImageError,
+    /// Its relative RMSE against the true image, estimated by taking the reference's own
+    /// mean square error out (MSE against the reference = MSE against the truth + the
+    /// reference's, the two being independent); equal to `error.rel_rmse` when the
+    /// reference's noise is unknown (a given reference file).
+    pub rel_rmse_vs_truth: f64,
 }
 
 /// One mode's error against time.
@@ -244,6 +249,7 @@ pub fn measure(
         points.push(Point {
             spp,
             seconds: sample.out.stats.totals.render_s,
+            rel_rmse_vs_truth: error.rel_rmse,
             error,
         });
     }
@@ -253,17 +259,37 @@ pub fn measure(
             .map(|p| (f64::from(p.spp), p.error.rmse))
             .collect::<Vec<_>>(),
     );
-    let timed: Vec<(f64, f64)> = points
-        .iter()
-        .map(|p| (p.seconds, p.error.rel_rmse))
-        .collect();
-    Ok(Curve {
+    let mut curve = Curve {
         label: runner.label(),
         rmse_slope: slope,
-        time_to_5pct: time_to(&timed, 0.05),
-        time_to_1pct: time_to(&timed, 0.01),
+        time_to_5pct: None,
+        time_to_1pct: None,
         points,
-    })
+    };
+    curve.time_targets();
+    Ok(curve)
+}
+
+impl Curve {
+    /// Sets the times to 5 % and 1 % from the points' relative RMSE against the truth.
+    fn time_targets(&mut self) {
+        let timed: Vec<(f64, f64)> = self
+            .points
+            .iter()
+            .map(|p| (p.seconds, p.rel_rmse_vs_truth))
+            .collect();
+        self.time_to_5pct = time_to(&timed, 0.05);
+        self.time_to_1pct = time_to(&timed, 0.01);
+    }
+
+    /// Takes a reference's own relative MSE `ref_rel_mse` out of every point's error.
+    fn remove_reference_noise(&mut self, ref_rel_mse: f64) {
+        for p in &mut self.points {
+            let mse = p.error.rel_rmse * p.error.rel_rmse - ref_rel_mse;
+            p.rel_rmse_vs_truth = mse.max(0.0).sqrt();
+        }
+        self.time_targets();
+    }
 }
 
 /// Renders the reference of `prepared` at `spp` with a seed no measured render uses.
@@ -300,6 +326,10 @@ pub struct ConvergenceReport {
     pub settings: String,
     /// One curve per mode and farm size.
     pub curves: Vec<Curve>,
+    /// The reference's own relative RMSE, estimated from the 1-spp error when this command
+    /// rendered the reference (error at 1 spp / √reference spp): errors far below it cannot
+    /// be measured against this reference, and times to reach them are extrapolated.
+    pub reference_rel_rmse: Option<f64>,
 }
 
 /// Runs the convergence benchmark.
@@ -318,7 +348,7 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
     base.validate(&prepared.scene)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let (reference, reference_note) = match &args.reference {
+    let (reference, reference_note, reference_spp) = match &args.reference {
         Some(path) => {
             let (w, h, pixels) = film::read_exr(path)?;
             if (w, h) != (args.size, args.size) {
@@ -329,7 +359,7 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
                     args.size
                 );
             }
-            (pixels, format!("reference {}", path.display()))
+            (pixels, format!("reference {}", path.display()), None)
         }
         None => {
             let bytes = std::fs::read(&args.scene)
@@ -357,6 +387,7 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
                     args.reference_spp,
                     name.unwrap_or_default()
                 ),
+                Some(args.reference_spp),
             )
         }
     };
@@ -371,6 +402,17 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
     for runner in runners {
         curves.push(measure(&prepared, &base, runner, &spps, &reference, cores)?);
     }
+    // At 1 spp, MSE = σ² (1 + 1/N) against a reference of N spp: the reference's own MSE
+    // is σ²/N.
+    let reference_rel_rmse = reference_spp.and_then(|n| {
+        let first = curves.first()?.points.first()?;
+        (first.spp == 1).then(|| first.error.rel_rmse / f64::from(n + 1).sqrt())
+    });
+    if let Some(r) = reference_rel_rmse {
+        curves
+            .iter_mut()
+            .for_each(|c| c.remove_reference_noise(r * r));
+    }
     let report = ConvergenceReport {
         machine: super::machine(),
         command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -381,6 +423,7 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
             args.size, args.max_depth
         ),
         curves,
+        reference_rel_rmse,
     };
     crate::cli::write_json(&args.out.join("convergence.json"), &report)?;
     crate::cli::write_text(&args.out.join("convergence.csv"), &csv(&report))?;
@@ -392,13 +435,20 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
 }
 
 fn csv(report: &ConvergenceReport) -> String {
-    let mut s = String::from("curve,spp,seconds,rmse,rel_rmse,rel_mse,bias\n");
+    let mut s = String::from("curve,spp,seconds,rmse,rel_rmse,rel_rmse_vs_truth,rel_mse,bias\n");
     for c in &report.curves {
         for p in &c.points {
             let e = &p.error;
             s.push_str(&format!(
-                "{},{},{:.6},{:.6e},{:.6e},{:.6e},{:.6e}\n",
-                c.label, p.spp, p.seconds, e.rmse, e.rel_rmse, e.rel_mse, e.bias
+                "{},{},{:.6},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}\n",
+                c.label,
+                p.spp,
+                p.seconds,
+                e.rmse,
+                e.rel_rmse,
+                p.rel_rmse_vs_truth,
+                e.rel_mse,
+                e.bias
             ));
         }
     }
@@ -415,6 +465,11 @@ fn markdown(report: &ConvergenceReport) -> String {
         Some(t) => format!("{:.2}", t.seconds),
         None => "n/a".into(),
     };
+    if let Some(r) = report.reference_rel_rmse {
+        md.push_str(&format!(
+            "The reference's own relative RMSE is about {r:.4} (the 1-spp error over √(N+1)); its mean square is taken out of each point's before the times to 5 % and 1 % are found (column rel. RMSE vs truth), and a time beyond the last point is extrapolated by the 1/√t law.\n\n"
+        ));
+    }
     md.push_str("| curve | RMSE slope vs spp | s to 5 % rel. RMSE | s to 1 % rel. RMSE |\n|---|---:|---:|---:|\n");
     for c in &report.curves {
         md.push_str(&format!(
@@ -425,13 +480,20 @@ fn markdown(report: &ConvergenceReport) -> String {
             show(&c.time_to_1pct)
         ));
     }
-    md.push_str("\n| curve | spp | s | RMSE | rel. RMSE | rel. MSE | mean bias |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    md.push_str("\n| curve | spp | s | RMSE | rel. RMSE | rel. RMSE vs truth | rel. MSE | mean bias |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
     for c in &report.curves {
         for p in &c.points {
             let e = &p.error;
             md.push_str(&format!(
-                "| {} | {} | {:.3} | {:.4e} | {:.4} | {:.3e} | {:+.2e} |\n",
-                c.label, p.spp, p.seconds, e.rmse, e.rel_rmse, e.rel_mse, e.bias
+                "| {} | {} | {:.3} | {:.4e} | {:.4} | {:.4} | {:.3e} | {:+.2e} |\n",
+                c.label,
+                p.spp,
+                p.seconds,
+                e.rmse,
+                e.rel_rmse,
+                p.rel_rmse_vs_truth,
+                e.rel_mse,
+                e.bias
             ));
         }
     }
@@ -549,5 +611,32 @@ mod tests {
         assert!((t.seconds - 100.0).abs() < 1e-6 && t.extrapolated, "{t:?}");
         assert_eq!(time_to(&pts, 5.0).map(|t| t.seconds), Some(1.0));
         assert_eq!(spp_ladder(100), vec![1, 2, 4, 8, 16, 32, 64]);
+    }
+
+    #[test]
+    fn the_reference_noise_is_taken_out_of_the_error() {
+        let point = |spp: u32, seconds: f64, rel_rmse: f64| Point {
+            spp,
+            seconds,
+            error: ImageError {
+                rel_rmse,
+                ..ImageError::default()
+            },
+            rel_rmse_vs_truth: rel_rmse,
+        };
+        // True errors 0.2 and 0.1 seen through a reference of relative RMSE 0.05.
+        let seen = |e: f64| (e * e + 0.0025f64).sqrt();
+        let mut c = Curve {
+            label: "x".into(),
+            points: vec![point(1, 1.0, seen(0.2)), point(4, 4.0, seen(0.1))],
+            rmse_slope: 0.0,
+            time_to_5pct: None,
+            time_to_1pct: None,
+        };
+        c.remove_reference_noise(0.0025);
+        assert!((c.points[1].rel_rmse_vs_truth - 0.1).abs() < 1e-12);
+        // 0.1 at 4 s falls to 0.05 at 16 s by the 1/√t law.
+        let t = c.time_to_5pct.expect("time");
+        assert!((t.seconds - 16.0).abs() < 1e-9 && t.extrapolated, "{t:?}");
     }
 }

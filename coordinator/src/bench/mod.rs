@@ -348,6 +348,9 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
+    if report.scenes.iter().all(|s| s.modes.is_empty()) {
+        return md;
+    }
     md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
         let wf = s.modes.iter().find(|m| m.mode == "wavefront");
