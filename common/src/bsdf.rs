@@ -318,6 +318,23 @@ mod tests {
         assert!(p > 1e-3, "p-value {p}");
     }
 
+    /// The χ² p-value of 400 k samples of `bsdf` for `wo` against its pdf.
+    fn bsdf_chi2(bsdf: &Bsdf, wo: Vec3) -> f64 {
+        chi2_test(
+            |i| {
+                let i = u64::from(i);
+                bsdf.sample(
+                    wo,
+                    hash_uniform(i, 3),
+                    [hash_uniform(i, 4), hash_uniform(i, 5)],
+                )
+                .map(|s| s.wi)
+            },
+            |wi| bsdf.pdf(wo, wi),
+            400_000,
+        )
+    }
+
     #[test]
     fn bsdf_sampling_matches_its_pdf_for_many_materials() {
         for &(metallic, roughness) in &[
@@ -331,19 +348,7 @@ mod tests {
             for &theta_deg in &[10.0f32, 60.0, 85.0] {
                 let bsdf = Bsdf::new(&surface(0.8, metallic, roughness));
                 let wo = spherical_direction(theta_deg.to_radians().cos(), 0.7);
-                let p = chi2_test(
-                    |i| {
-                        let i = u64::from(i);
-                        bsdf.sample(
-                            wo,
-                            hash_uniform(i, 3),
-                            [hash_uniform(i, 4), hash_uniform(i, 5)],
-                        )
-                        .map(|s| s.wi)
-                    },
-                    |wi| bsdf.pdf(wo, wi),
-                    400_000,
-                );
+                let p = bsdf_chi2(&bsdf, wo);
                 assert!(
                     p > 1e-3,
                     "metallic {metallic} roughness {roughness} theta {theta_deg}: p-value {p}"
@@ -458,19 +463,7 @@ mod tests {
         for &(metallic, roughness) in &[(0.0, 1.0), (1.0, 0.5), (0.0, 0.5)] {
             let bsdf = Bsdf::new(&surface(0.8, metallic, roughness));
             let wo = spherical_direction(grazing, 0.7);
-            let p = chi2_test(
-                |i| {
-                    let i = u64::from(i);
-                    bsdf.sample(
-                        wo,
-                        hash_uniform(i, 3),
-                        [hash_uniform(i, 4), hash_uniform(i, 5)],
-                    )
-                    .map(|s| s.wi)
-                },
-                |wi| bsdf.pdf(wo, wi),
-                400_000,
-            );
+            let p = bsdf_chi2(&bsdf, wo);
             assert!(
                 p > 1e-3,
                 "metallic {metallic} roughness {roughness} at 89.9°: p-value {p}"

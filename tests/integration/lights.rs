@@ -11,14 +11,21 @@ use clustrace_coordinator::render::{Prepared, RenderSettings};
 use clustrace_tests::render_film;
 use glam::{Mat4, Quat, Vec3};
 
-fn plane_under(light: PunctualLight) -> Scene {
-    let mut scene = Scene::default();
-    scene.materials.push(Material {
+/// A Lambertian material of albedo 0.5.
+fn grey() -> Material {
+    Material {
         base_color: glam::Vec4::new(0.5, 0.5, 0.5, 1.0),
         metallic: 0.0,
         specular: 0.0,
         ..Material::default()
-    });
+    }
+}
+
+/// A 20 × 20 plane of material 0 (grey) at y = 0, seen straight down from height 1 through
+/// a field of view of `yfov_deg`.
+fn grey_plane(yfov_deg: f32) -> Scene {
+    let mut scene = Scene::default();
+    scene.materials.push(grey());
     let (a, b, c, d) = (
         Vec3::new(-10., 0., 10.),
         Vec3::new(10., 0., 10.),
@@ -32,8 +39,13 @@ fn plane_under(light: PunctualLight) -> Scene {
             Quat::from_rotation_x(-FRAC_PI_2),
             Vec3::new(0.0, 1.0, 0.0),
         ),
-        yfov: 4f32.to_radians(),
+        yfov: yfov_deg.to_radians(),
     });
+    scene
+}
+
+fn plane_under(light: PunctualLight) -> Scene {
+    let mut scene = grey_plane(4.0);
     scene.punctual_lights.push(light);
     scene
 }
@@ -133,12 +145,7 @@ fn a_sphere_lit_from_the_side_has_no_acne() {
     use clustrace_common::camera::Camera;
     use clustrace_common::procedural::SceneBuilder;
     let mut b = SceneBuilder::default();
-    let m = b.material(Material {
-        base_color: glam::Vec4::new(0.5, 0.5, 0.5, 1.0),
-        metallic: 0.0,
-        specular: 0.0,
-        ..Material::default()
-    });
+    let m = b.material(grey());
     b.mesh(m).sphere(Vec3::ZERO, 1.0, 256, 512);
     let desc = CameraDesc {
         world: Mat4::from_translation(Vec3::new(0.0, 0.0, 4.0)),
@@ -210,13 +217,7 @@ fn polygon_irradiance(p: Vec3, n: Vec3, vertices: &[Vec3], le: f64) -> f64 {
 #[test]
 fn a_quad_light_over_a_plane_matches_lamberts_formula() {
     use clustrace_common::camera::Camera;
-    let mut scene = Scene::default();
-    scene.materials.push(Material {
-        base_color: glam::Vec4::new(0.5, 0.5, 0.5, 1.0),
-        metallic: 0.0,
-        specular: 0.0,
-        ..Material::default()
-    });
+    let mut scene = grey_plane(10.0);
     let le = 4.0f32;
     scene.materials.push(Material {
         base_color: glam::Vec4::new(0.0, 0.0, 0.0, 1.0),
@@ -225,14 +226,6 @@ fn a_quad_light_over_a_plane_matches_lamberts_formula() {
         emissive: Vec3::splat(le),
         ..Material::default()
     });
-    let (a, b, c, d) = (
-        Vec3::new(-10., 0., 10.),
-        Vec3::new(10., 0., 10.),
-        Vec3::new(10., 0., -10.),
-        Vec3::new(-10., 0., -10.),
-    );
-    scene.push_flat_triangle([a, b, c], 0);
-    scene.push_flat_triangle([a, c, d], 0);
     // The light: 0.4 × 0.4 at height 0.5, beside the camera's view, facing down.
     let quad = [
         Vec3::new(0.2, 0.5, -0.2),
@@ -246,14 +239,7 @@ fn a_quad_light_over_a_plane_matches_lamberts_formula() {
         scene.geometric_normal(2).y < 0.0,
         "the light faces the plane"
     );
-    let desc = CameraDesc {
-        world: Mat4::from_rotation_translation(
-            Quat::from_rotation_x(-FRAC_PI_2),
-            Vec3::new(0.0, 1.0, 0.0),
-        ),
-        yfov: 10f32.to_radians(),
-    };
-    scene.cameras.push(desc);
+    let desc = scene.cameras[0];
     let (w, h) = (16u32, 16u32);
     let settings = RenderSettings {
         width: w,
