@@ -73,6 +73,11 @@ impl Bsdf {
         }
     }
 
+    /// Whether the BSDF has a GGX lobe (F₉₀ > 0): without one, no GGX term is evaluated.
+    pub fn has_specular(&self) -> bool {
+        self.has_specular
+    }
+
     /// GGX D written as `1 / (π α² ((x² + y²)/α² + z²)²)`, which avoids the cancellation of
     /// `1 − cos²θ` that the textbook form suffers at small α.
     fn d(&self, h: Vec3) -> f32 {

@@ -9,6 +9,7 @@ pub mod bsdf;
 pub mod bvh;
 pub mod camera;
 pub mod error;
+pub mod features;
 pub mod film;
 pub mod gltf_load;
 pub mod intersect;

@@ -45,7 +45,7 @@ pub struct LightSample {
     pub is_delta: bool,
 }
 
-fn luminance(c: Vec3) -> f32 {
+pub(crate) fn luminance(c: Vec3) -> f32 {
     0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
 }
 
@@ -128,7 +128,9 @@ impl LightSet {
     }
 
     /// Samples a light for shading point `p` (geometric normal `ng`) with three uniform
-    /// numbers: which light, then a point on it.
+    /// numbers: which light, then a point on it. A point on an emitter that faces away from
+    /// `p` (or emits nothing there) is culled: `None`, no shadow ray; with `keep_culled` it
+    /// comes back with zero radiance and zero pdf instead (the skip forced off).
     pub fn sample(
         &self,
         scene: &Scene,
@@ -136,6 +138,7 @@ impl LightSet {
         ng: Vec3,
         u_pick: f32,
         u: [f32; 2],
+        keep_culled: bool,
     ) -> Option<LightSample> {
         let table = self.table.as_ref()?;
         let (index, pmf) = table.sample(u_pick);
@@ -155,15 +158,24 @@ impl LightSet {
                 } else {
                     cos_light
                 };
-                if cos_light <= 0.0 || hp.surface.emission == Vec3::ZERO {
+                let culled = cos_light <= 0.0 || hp.surface.emission == Vec3::ZERO;
+                if culled && !keep_culled {
                     return None;
                 }
-                let pdf = pmf * dist2 / (area * cos_light);
+                let pdf = if culled {
+                    0.0
+                } else {
+                    pmf * dist2 / (area * cos_light)
+                };
                 let shadow_ray = spawn_ray_to(p, ng, hp.p, hp.ng);
                 Some(LightSample {
                     shadow_ray,
                     wi,
-                    li: hp.surface.emission,
+                    li: if culled {
+                        Vec3::ZERO
+                    } else {
+                        hp.surface.emission
+                    },
                     pdf,
                     is_delta: false,
                 })

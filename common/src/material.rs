@@ -80,6 +80,14 @@ impl Material {
         self.emissive.max_element() > 0.0
     }
 
+    /// How many textures a shading point of this material reads (0 to 3).
+    pub fn texture_count(&self) -> u32 {
+        let emissive = self.is_emissive() && self.emissive_tex.is_some();
+        u32::from(self.base_color_tex.is_some())
+            + u32::from(self.metallic_roughness_tex.is_some())
+            + u32::from(emissive)
+    }
+
     /// The material's values at texture coordinates `uv`.
     pub fn at(&self, uv: Vec2, textures: &[Texture]) -> SurfacePoint {
         let read =

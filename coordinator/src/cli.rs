@@ -115,6 +115,11 @@ pub struct RenderArgs {
     #[arg(long, value_enum, default_value_t = LightSampling::Mis)]
     #[serde(default)]
     pub light_sampling: LightSampling,
+    /// Do the work the skips avoid: trace a dark scene, trace shadow rays toward light samples
+    /// that face away. The image is the same; only the counters and the time change.
+    #[arg(long)]
+    #[serde(default)]
+    pub no_skip: bool,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -329,6 +334,7 @@ impl RenderArgs {
             traversal: self.traversal.0,
             cluster_policy: self.cluster_policy,
             light_sampling: self.light_sampling,
+            no_skip: self.no_skip,
             ..RenderSettings::default()
         }
     }
@@ -436,12 +442,8 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         prepared.bvh.node_count(),
         prepared.bvh_build_s
     );
-    if prepared.lights.is_empty() && settings.background == Vec3::ZERO {
-        tracing::warn!(
-            "{}: nothing emits light and the background is black: the image is black",
-            args.scene.display()
-        );
-    }
+    let features = clustrace_common::features::SceneFeatures::of(&prepared.scene);
+    tracing::info!("{}: {}", args.scene.display(), features.summary());
     let bar = std::io::stderr().is_terminal().then(|| {
         let bar = indicatif::ProgressBar::new(
             u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
@@ -500,6 +502,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         bvh_bytes: prepared.bvh.memory_bytes() as u64,
         load_s,
         bvh_build_s: prepared.bvh_build_s,
+        features,
     };
     let pixels = output.film.pixels();
     film::write_exr(&args.output, settings.width, settings.height, &pixels)?;

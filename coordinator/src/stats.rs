@@ -107,6 +107,8 @@ pub struct SceneStats {
     pub bvh_nodes: u64,
     /// Bytes of the BVH and its triangles.
     pub bvh_bytes: u64,
+    /// What the scene uses (emitters, lights, textures, specular and double-sided surfaces).
+    pub features: clustrace_common::features::SceneFeatures,
     /// Seconds to load the scene.
     pub load_s: f64,
     /// Seconds to build the BVH.
@@ -139,6 +141,10 @@ pub struct Totals {
     pub peak_rss_bytes: Option<u64>,
     /// Samples whose radiance was NaN or infinite: counted, never accumulated.
     pub nonfinite_samples: u64,
+    /// Shading work done and skipped (GGX evaluations, texture reads, shadow rays).
+    pub work: crate::render::path::ShadeWork,
+    /// Paths not traced because the scene is dark (nothing emits, black background).
+    pub dark_scene_paths_skipped: u64,
 }
 
 /// The statistics of one render.

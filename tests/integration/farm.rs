@@ -330,10 +330,11 @@ fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
         .collect();
     assert_eq!(names.len(), 2, "only the two good workers joined: {farm}");
     assert!(!names.contains(&"intruder"));
-    // Round trip on the wire: 28-byte rays out, at most 16-byte results back, plus framing.
+    // Round trip on the wire: 28-byte rays out, at most 16-byte results back, plus framing,
+    // per ray sent (backups and retries count: they are scheduling's cost, not the format's).
     let t = &farm["totals"];
     let per_ray = (t["bytes_out"].as_f64().expect("out") + t["bytes_in"].as_f64().expect("in"))
-        / t["rays"].as_f64().expect("rays");
+        / t["dispatched_rays"].as_f64().expect("rays");
     assert!(per_ray <= 48.0, "{per_ray} wire bytes per ray");
     // Each depth's traverse stage says where its time went.
     let all: serde_json::Value =

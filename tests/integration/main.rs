@@ -10,4 +10,5 @@ mod furnace;
 mod identity;
 mod lights;
 mod shared_scenes;
+mod skips;
 mod stability;

@@ -219,6 +219,8 @@ pub struct FarmTotals {
     pub tasks: u64,
     /// Dispatches (tasks plus retries).
     pub dispatches: u64,
+    /// Rays of all dispatches (backups and retries included): what the wire carried.
+    pub dispatched_rays: u64,
     /// Tasks put back in the queue (expiry, disconnect, rejection, failure, blocklist).
     pub requeued: u64,
     /// Results dropped because their lease was not active.
@@ -721,6 +723,7 @@ impl Farm {
             cluster_sizes: slot.spec.cluster_sizes.clone(),
         };
         let bytes = prost::Message::encoded_len(&msg) as u64;
+        let rays = slot.spec.rays.len() as u64;
         let Some(w) = st.workers.get_mut(&id) else {
             return false;
         };
@@ -736,6 +739,7 @@ impl Farm {
         w.stats.bytes_out += bytes;
         st.totals.bytes_out += bytes;
         st.totals.dispatches += 1;
+        st.totals.dispatched_rays += rays;
         st.leases.insert(
             lease,
             Lease {

@@ -10,11 +10,18 @@ use rayon::prelude::*;
 use clustrace_common::bvh::{Bvh, TraceCounters};
 
 use super::PathSample;
-use super::path::ShadingContext;
+use super::path::{ShadeWork, ShadingContext};
 use crate::stats::RenderStats;
 
 /// Per-depth counters of one thread: (closest, shadow) per depth.
 type DepthCounters = Vec<(TraceCounters, TraceCounters)>;
+
+/// What one thread's chunk of paths counted.
+#[derive(Default)]
+struct ChunkCounters {
+    depths: DepthCounters,
+    work: ShadeWork,
+}
 
 /// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
 /// in path order.
@@ -26,10 +33,10 @@ pub fn render_pass(
 ) -> Vec<PathSample> {
     let start = Instant::now();
     let ids: Vec<u64> = range.collect();
-    let (samples, counters): (Vec<Vec<PathSample>>, Vec<DepthCounters>) = ids
+    let (samples, counters): (Vec<Vec<PathSample>>, Vec<ChunkCounters>) = ids
         .par_chunks(1024)
         .map(|chunk| {
-            let mut counters: DepthCounters = Vec::new();
+            let mut counters = ChunkCounters::default();
             let out = chunk
                 .iter()
                 .map(|&p| trace_path(ctx, bvh, p, &mut counters))
@@ -39,7 +46,8 @@ pub fn render_pass(
         .unzip();
     let mut n_depths = 0;
     for thread in &counters {
-        for (depth, (closest, shadow)) in thread.iter().enumerate() {
+        stats.totals.work.add(&thread.work);
+        for (depth, (closest, shadow)) in thread.depths.iter().enumerate() {
             let d = stats.depth(depth as u32);
             d.closest.add_trace(closest, &[]);
             d.shadow.add_trace(shadow, &[]);
@@ -55,8 +63,9 @@ pub fn render_pass(
     samples.into_iter().flatten().collect()
 }
 
-fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, counters: &mut DepthCounters) -> PathSample {
+fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, chunk: &mut ChunkCounters) -> PathSample {
     let (mut state, mut ray) = ctx.numbered_path(p);
+    let counters = &mut chunk.depths;
     loop {
         let depth = state.depth as usize;
         if counters.len() <= depth {
@@ -71,7 +80,10 @@ fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, counters: &mut DepthCount
         }
         match result.next {
             Some(next) => ray = next,
-            None => return (state.pixel, state.radiance, state.alpha),
+            None => {
+                chunk.work.add(&state.work);
+                return (state.pixel, state.radiance, state.alpha);
+            }
         }
     }
 }

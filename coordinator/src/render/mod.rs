@@ -87,6 +87,9 @@ pub struct RenderSettings {
     pub max_paths_in_flight: usize,
     /// How direct light is estimated.
     pub light_sampling: LightSampling,
+    /// Do the work the skips avoid (`--no-skip`): a dark scene is traced, shadow rays toward
+    /// culled light samples are traced. For tests: the image must not change.
+    pub no_skip: bool,
 }
 
 impl Default for RenderSettings {
@@ -107,6 +110,7 @@ impl Default for RenderSettings {
             chunk_size: 256,
             max_paths_in_flight: 1 << 20,
             light_sampling: LightSampling::Mis,
+            no_skip: false,
         }
     }
 }
@@ -274,6 +278,7 @@ pub fn render(
         background: settings.background,
         seed: settings.seed,
         light_sampling: settings.light_sampling,
+        no_skip: settings.no_skip,
     };
     let pixels = u64::from(settings.width) * u64::from(settings.height);
     let total = pixels * u64::from(settings.spp);
@@ -284,6 +289,17 @@ pub fn render(
         ..RenderStats::default()
     };
     let start = Instant::now();
+    if !settings.no_skip && prepared.lights.is_empty() && settings.background == Vec3::ZERO {
+        // Nothing emits and nothing comes from outside: every path carries zero radiance.
+        // The film stays black, alpha included (coverage is not traced either).
+        tracing::warn!(
+            "nothing emits light and the background is black: the image is black, nothing traced"
+        );
+        stats.totals.dark_scene_paths_skipped = total;
+        progress(total, total);
+        stats.finish(start.elapsed().as_secs_f64());
+        return Ok(RenderOutput { film, stats });
+    }
     let mut first = 0u64;
     while first < total {
         let count = (total - first).min(settings.max_paths_in_flight as u64);

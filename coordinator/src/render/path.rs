@@ -44,6 +44,30 @@ pub enum LightSampling {
     Bsdf,
 }
 
+/// Work a path's shading did or skipped, summed into the stats (`totals.work`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ShadeWork {
+    /// Shading points whose BSDF has a GGX lobe (GGX evaluated there).
+    pub ggx_points: u64,
+    /// Shading points without one: GGX evaluation skipped.
+    pub ggx_skipped: u64,
+    /// Texture reads (base colour, metallic-roughness, emissive) of shading points.
+    pub texture_lookups: u64,
+    /// Light samples that made no shadow ray: the light faces away, emits nothing there, or
+    /// lies behind the surface (BSDF zero).
+    pub shadow_rays_skipped: u64,
+}
+
+impl ShadeWork {
+    /// Adds `other` into `self`.
+    pub fn add(&mut self, other: &ShadeWork) {
+        self.ggx_points += other.ggx_points;
+        self.ggx_skipped += other.ggx_skipped;
+        self.texture_lookups += other.texture_lookups;
+        self.shadow_rays_skipped += other.shadow_rays_skipped;
+    }
+}
+
 /// The state of one path between stages; `path id` is its index in the pass.
 #[derive(Clone, Copy, Debug)]
 pub struct PathState {
@@ -61,6 +85,8 @@ pub struct PathState {
     pub depth: u32,
     /// The solid-angle pdf of the BSDF sample that made the current ray (for MIS).
     pub bsdf_pdf: f32,
+    /// What its shading did and skipped so far.
+    pub work: ShadeWork,
 }
 
 /// What shading a hit asks for next.
@@ -94,6 +120,9 @@ pub struct ShadingContext<'a> {
     pub seed: u64,
     /// How direct light is estimated.
     pub light_sampling: LightSampling,
+    /// Do the work skips would avoid (`--no-skip`): shadow rays toward culled light samples
+    /// are traced, adding nothing.
+    pub no_skip: bool,
 }
 
 impl ShadingContext<'_> {
@@ -120,6 +149,7 @@ impl ShadingContext<'_> {
             alpha: 0.0,
             depth: 0,
             bsdf_pdf: 0.0,
+            work: ShadeWork::default(),
         };
         (state, self.camera.ray(x, y))
     }
@@ -169,31 +199,51 @@ impl ShadingContext<'_> {
         };
         let frame = Frame::from_normal(ns);
         let bsdf = Bsdf::new(&hp.surface);
+        if bsdf.has_specular() {
+            state.work.ggx_points += 1;
+        } else {
+            state.work.ggx_skipped += 1;
+        }
+        state.work.texture_lookups += u64::from(
+            self.scene.materials[self.scene.material_of[hit.prim as usize] as usize]
+                .texture_count(),
+        );
         let wo = frame.to_local(wo_world);
         let key = state.key;
 
         let mut result = ShadeResult::default();
-        if let Some(ls) = self.lights.sample(
+        let sampled = self.lights.sample(
             self.scene,
             hp.p,
             ng,
             key.uniform(depth, dim::LIGHT_PICK),
             key.uniform2(depth, dim::LIGHT_U),
-        ) {
+            self.no_skip,
+        );
+        let mut shadow_skipped = sampled.is_none() && !self.lights.is_empty();
+        if let Some(ls) = sampled {
             let wi = frame.to_local(ls.wi);
             let f = bsdf.eval(wo, wi) * wi.z.abs();
-            if f != Vec3::ZERO && ls.pdf > 0.0 {
+            let contribution = if f != Vec3::ZERO && ls.pdf > 0.0 {
                 let weight = match self.light_sampling {
                     _ if ls.is_delta => 1.0,
                     LightSampling::Mis => power_heuristic(ls.pdf, bsdf.pdf(wo, wi)),
                     LightSampling::Nee => 1.0,
                     LightSampling::Bsdf => 0.0,
                 };
-                let contribution = state.throughput * f * ls.li * (weight / ls.pdf);
-                if contribution != Vec3::ZERO {
-                    result.shadow = Some((ls.shadow_ray, contribution));
-                }
+                state.throughput * f * ls.li * (weight / ls.pdf)
+            } else {
+                Vec3::ZERO
+            };
+            if contribution != Vec3::ZERO || self.no_skip {
+                // Forced off, the skip traces the ray and adds nothing.
+                result.shadow = Some((ls.shadow_ray, contribution));
+            } else {
+                shadow_skipped = true;
             }
+        }
+        if shadow_skipped {
+            state.work.shadow_rays_skipped += 1;
         }
 
         let Some(s) = bsdf.sample(

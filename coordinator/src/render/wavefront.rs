@@ -229,6 +229,9 @@ pub fn render_pass(
         + occluded.capacity()
         + n * 4
         + peak_stage_bytes;
+    for s in &states {
+        stats.totals.work.add(&s.work);
+    }
     let per_path = pass_bytes as f64 / n.max(1) as f64;
     stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
     Ok(states

@@ -1,0 +1,79 @@
+//! Skipping what a scene does not need: counters prove each skip, and the image does not
+//! change when the skip is forced off (`no_skip`).
+
+use clustrace_common::procedural;
+use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
+use clustrace_tests::render_film;
+
+fn settings(mode: Mode, no_skip: bool) -> RenderSettings {
+    RenderSettings {
+        width: 24,
+        height: 24,
+        spp: 8,
+        max_depth: 5,
+        mode,
+        no_skip,
+        ..RenderSettings::default()
+    }
+}
+
+fn rgb_bits(film: &clustrace_common::film::Film) -> Vec<u32> {
+    film.pixels()
+        .iter()
+        .flat_map(|p| p[..3].iter().map(|v| v.to_bits()))
+        .collect()
+}
+
+/// The furnace's walls are purely Lambertian (specular factor 0) and untextured: no shading
+/// point evaluates GGX or reads a texture.
+#[test]
+fn an_all_diffuse_untextured_scene_evaluates_no_ggx_and_reads_no_texture() {
+    let prepared = Prepared::new(procedural::furnace(0.5, 1.0).to_scene());
+    for mode in [Mode::Classic, Mode::Clustered] {
+        let (_, stats) = render_film(&prepared, &settings(mode, false), 2);
+        let w = stats.totals.work;
+        assert_eq!(w.ggx_points, 0, "{mode:?}: {w:?}");
+        assert!(w.ggx_skipped > 1000, "{mode:?}: {w:?}");
+        assert_eq!(w.texture_lookups, 0, "{mode:?}: {w:?}");
+    }
+    // The Cornell box's materials have glTF's default specular lobe: GGX is evaluated.
+    let cornell = Prepared::new(procedural::cornell_box().to_scene());
+    let (_, stats) = render_film(&cornell, &settings(Mode::Clustered, false), 2);
+    assert!(stats.totals.work.ggx_points > 0);
+}
+
+/// Nothing emits and the background is black: nothing is traced, and the image equals the
+/// fully traced one (black); forced off, the same render traces every path.
+#[test]
+fn a_dark_scene_renders_black_without_tracing() {
+    let prepared = Prepared::new(procedural::furnace(0.5, 0.0).to_scene());
+    let (film, stats) = render_film(&prepared, &settings(Mode::Clustered, false), 2);
+    assert_eq!(stats.totals.rays + stats.totals.shadow_rays, 0);
+    assert_eq!(stats.totals.dark_scene_paths_skipped, 24 * 24 * 8);
+    let (traced, traced_stats) = render_film(&prepared, &settings(Mode::Clustered, true), 2);
+    assert!(traced_stats.totals.rays >= 24 * 24 * 8);
+    assert_eq!(traced_stats.totals.dark_scene_paths_skipped, 0);
+    assert_eq!(rgb_bits(&film), rgb_bits(&traced));
+    assert!(rgb_bits(&film).iter().all(|&b| b == 0), "black");
+}
+
+/// In the Cornell box many light samples land on the light's back or behind the surface:
+/// they make no shadow ray. Forced off, exactly those rays are traced, and the image is the
+/// same bits.
+#[test]
+fn culled_light_samples_make_no_shadow_ray_and_change_nothing() {
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    for mode in [Mode::Classic, Mode::Wavefront, Mode::Clustered] {
+        let (film, stats) = render_film(&prepared, &settings(mode, false), 2);
+        let (forced, forced_stats) = render_film(&prepared, &settings(mode, true), 2);
+        let skipped = stats.totals.work.shadow_rays_skipped;
+        assert!(skipped > 1000, "{mode:?}: {skipped} skipped");
+        assert_eq!(
+            forced_stats.totals.shadow_rays,
+            stats.totals.shadow_rays + skipped - forced_stats.totals.work.shadow_rays_skipped,
+            "{mode:?}: forced off, the skipped shadow rays are traced"
+        );
+        assert_eq!(rgb_bits(&film), rgb_bits(&forced), "{mode:?}");
+        assert_eq!(stats.totals.rays, forced_stats.totals.rays, "{mode:?}");
+    }
+}
