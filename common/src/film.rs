@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 
 use crate::error::{Error, Result};
+use crate::light::luminance;
 use crate::texture::linear_to_srgb;
 
 /// Accumulated radiance and coverage per pixel.
@@ -17,6 +18,8 @@ pub struct Film {
     /// Height in pixels.
     pub height: u32,
     sum: Vec<[f64; 4]>,
+    /// Per pixel, the sum of the squared luminance of its samples (for error estimates).
+    sum_sq: Vec<f64>,
     samples: Vec<u32>,
 }
 
@@ -28,6 +31,7 @@ impl Film {
             width,
             height,
             sum: vec![[0.0; 4]; n],
+            sum_sq: vec![0.0; n],
             samples: vec![0; n],
         }
     }
@@ -40,7 +44,28 @@ impl Film {
         s[1] += f64::from(l.y);
         s[2] += f64::from(l.z);
         s[3] += f64::from(alpha);
+        let y = f64::from(luminance(l));
+        self.sum_sq[pixel as usize] += y * y;
         self.samples[pixel as usize] += 1;
+    }
+
+    /// Samples added to `pixel`.
+    pub fn samples(&self, pixel: u32) -> u32 {
+        self.samples[pixel as usize]
+    }
+
+    /// The mean luminance of `pixel` and the estimated standard error of that mean (the
+    /// sample standard deviation over √n); (0, ∞) with fewer than two samples.
+    pub fn mean_and_error(&self, pixel: u32) -> (f64, f64) {
+        let i = pixel as usize;
+        let n = f64::from(self.samples[i]);
+        if n < 2.0 {
+            return (0.0, f64::INFINITY);
+        }
+        let s = &self.sum[i];
+        let mean = (0.2126 * s[0] + 0.7152 * s[1] + 0.0722 * s[2]) / n;
+        let var = ((self.sum_sq[i] - n * mean * mean) / (n - 1.0)).max(0.0);
+        (mean, (var / n).sqrt())
     }
 
     /// The mean RGBA of every pixel, row by row from the top.

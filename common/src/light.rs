@@ -45,7 +45,8 @@ pub struct LightSample {
     pub is_delta: bool,
 }
 
-pub(crate) fn luminance(c: Vec3) -> f32 {
+/// Rec. 709 luminance of a linear RGB colour.
+pub fn luminance(c: Vec3) -> f32 {
     0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
 }
 

@@ -120,6 +120,20 @@ pub struct RenderArgs {
     #[arg(long)]
     #[serde(default)]
     pub no_skip: bool,
+    /// Adaptive sampling: a pixel stops once the estimated relative error of its mean is
+    /// below --target-error (--spp is then the most a pixel gets).
+    #[arg(long)]
+    #[serde(default)]
+    pub adaptive: bool,
+    /// Adaptive sampling: the relative error at which a pixel stops.
+    #[arg(long, default_value_t = 0.05)]
+    #[serde(default)]
+    pub target_error: f32,
+    /// Adaptive sampling: samples every pixel gets before it may stop (four times as many
+    /// for a pixel whose samples are all equal so far).
+    #[arg(long, default_value_t = 16)]
+    #[serde(default)]
+    pub min_spp: u32,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -335,6 +349,10 @@ impl RenderArgs {
             cluster_policy: self.cluster_policy,
             light_sampling: self.light_sampling,
             no_skip: self.no_skip,
+            adaptive: self.adaptive.then_some(crate::render::adaptive::Adaptive {
+                target_error: self.target_error,
+                min_spp: self.min_spp,
+            }),
             ..RenderSettings::default()
         }
     }

@@ -145,6 +145,9 @@ pub struct Totals {
     pub work: crate::render::path::ShadeWork,
     /// Paths not traced because the scene is dark (nothing emits, black background).
     pub dark_scene_paths_skipped: u64,
+    /// Adaptive sampling's rounds and savings (only with `--adaptive`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adaptive: Option<crate::render::adaptive::AdaptiveStats>,
 }
 
 /// The statistics of one render.

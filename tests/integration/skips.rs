@@ -77,3 +77,63 @@ fn culled_light_samples_make_no_shadow_ray_and_change_nothing() {
         assert_eq!(stats.totals.rays, forced_stats.totals.rays, "{mode:?}");
     }
 }
+
+/// Adaptive sampling takes each pixel's samples in the uniform render's order: with a target
+/// of 0 no pixel stops and the image is the uniform one, bit for bit; with a real target
+/// every pixel equals the uniform render at the spp where it stopped (so it is within that
+/// render's noise), fewer samples are taken, and flat regions stop early.
+#[test]
+fn adaptive_pixels_equal_the_uniform_render_at_the_spp_where_they_stopped() {
+    use clustrace_coordinator::render::adaptive::Adaptive;
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    let uniform_at = |spp: u32| {
+        let s = RenderSettings {
+            spp,
+            ..settings(Mode::Clustered, false)
+        };
+        render_film(&prepared, &s, 2).0
+    };
+    let adaptive = |target_error: f32| {
+        let s = RenderSettings {
+            spp: 64,
+            adaptive: Some(Adaptive {
+                target_error,
+                min_spp: 4,
+            }),
+            ..settings(Mode::Clustered, false)
+        };
+        render_film(&prepared, &s, 2)
+    };
+    let bits = |f: &clustrace_common::film::Film| -> Vec<u32> {
+        f.pixels().iter().flatten().map(|v| v.to_bits()).collect()
+    };
+    let (never, _) = adaptive(0.0);
+    assert_eq!(bits(&never), bits(&uniform_at(64)));
+
+    let (film, stats) = adaptive(0.3);
+    let a = stats.totals.adaptive.expect("adaptive stats");
+    assert!(a.samples_saved > 0 && a.pixels_stopped_early > 0, "{a:?}");
+    assert_eq!(a.samples + a.samples_saved, 24 * 24 * 64);
+    let mut by_spp = std::collections::BTreeMap::new();
+    for p in 0..24 * 24 {
+        by_spp
+            .entry(film.samples(p))
+            .or_insert_with(Vec::new)
+            .push(p);
+    }
+    assert!(
+        by_spp.len() >= 2,
+        "pixels stopped at different counts: {:?}",
+        by_spp.keys()
+    );
+    let pixels = film.pixels();
+    for (spp, list) in by_spp {
+        let reference = uniform_at(spp).pixels();
+        for p in list {
+            assert_eq!(
+                pixels[p as usize], reference[p as usize],
+                "pixel {p} at {spp} spp"
+            );
+        }
+    }
+}

@@ -53,6 +53,16 @@ pub struct ConvergenceArgs {
     /// cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The in-process modes to measure.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Mode::Classic, Mode::Wavefront, Mode::Clustered])]
+    pub modes: Vec<Mode>,
+    /// Uniform background radiance (grey), for scenes lit by a sky rather than emitters.
+    #[arg(long, default_value_t = 0.0)]
+    pub background: f32,
+    /// Also measure adaptive sampling (clustered mode) at target errors of 0.4, 0.2, 0.1,
+    /// 0.05 and 0.025, capped at --max-spp.
+    #[arg(long)]
+    pub adaptive: bool,
 }
 
 /// Error of an image against a reference, over the RGB channels of every pixel.
@@ -195,13 +205,19 @@ pub enum Runner {
     InProcess(Mode),
     /// On a farm of this many local workers (clustered mode).
     Farm(usize),
+    /// In process, clustered, adaptive sampling at these target errors (spp = the cap).
+    Adaptive(&'static [f32]),
 }
+
+/// The target errors of the adaptive curve.
+pub const ADAPTIVE_TARGETS: &[f32] = &[0.4, 0.2, 0.1, 0.05, 0.025];
 
 impl Runner {
     fn label(&self) -> String {
         match self {
             Runner::InProcess(m) => m.name().into(),
             Runner::Farm(n) => format!("farm-{n}"),
+            Runner::Adaptive(_) => "adaptive".into(),
         }
     }
 }
@@ -224,30 +240,51 @@ pub fn measure(
     cores: usize,
 ) -> Result<Curve> {
     let mut points = Vec::new();
-    for &spp in spps {
+    // (spp or cap, adaptive target)
+    let steps: Vec<(u32, Option<f32>)> = match runner {
+        Runner::Adaptive(targets) => {
+            let cap = spps.last().copied().unwrap_or(1);
+            targets.iter().map(|&t| (cap, Some(t))).collect()
+        }
+        _ => spps.iter().map(|&s| (s, None)).collect(),
+    };
+    for (spp, target) in steps {
         let settings = RenderSettings {
             spp,
-            seed: u64::from(spp),
+            seed: u64::from(spp) + target.map_or(0, |t| u64::from(t.to_bits())),
             mode: match runner {
                 Runner::InProcess(m) => m,
-                Runner::Farm(_) => Mode::Clustered,
+                Runner::Farm(_) | Runner::Adaptive(_) => Mode::Clustered,
             },
+            adaptive: target.map(|target_error| crate::render::adaptive::Adaptive {
+                target_error,
+                min_spp: 16.min(spp),
+            }),
             ..base.clone()
         };
         let workers = match runner {
-            Runner::InProcess(_) => None,
             Runner::Farm(n) => Some((n, (cores / n).max(1))),
+            _ => None,
         };
         let sample = render_once(prepared, &settings, workers, cores)?;
         let error = image_error(&sample.out.film.pixels(), reference);
+        let taken = sample
+            .out
+            .stats
+            .totals
+            .adaptive
+            .map_or(u64::from(spp), |a| {
+                a.samples / u64::from(base.width * base.height).max(1)
+            });
         eprintln!(
-            "convergence: {} at {spp} spp: {:.3} s, relative RMSE {:.4}",
+            "convergence: {} at {taken} spp{}: {:.3} s, relative RMSE {:.4}",
             runner.label(),
+            target.map_or(String::new(), |t| format!(" (target {t})")),
             sample.out.stats.totals.render_s,
             error.rel_rmse
         );
         points.push(Point {
-            spp,
+            spp: taken as u32,
             seconds: sample.out.stats.totals.render_s,
             rel_rmse_vs_truth: error.rel_rmse,
             error,
@@ -343,6 +380,7 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
         width: args.size,
         height: args.size,
         max_depth: args.max_depth,
+        background: glam::Vec3::splat(args.background),
         ..RenderSettings::default()
     };
     base.validate(&prepared.scene)?;
@@ -366,8 +404,15 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
                 .with_context(|| format!("cannot read {}", args.scene.display()))?;
             let hash = clustrace_common::wire::hex(&blake3::hash(&bytes).as_bytes()[..8]);
             let cached = args.out.join(format!(
-                "reference-{hash}-{}px-{}spp-d{}.exr",
-                args.size, args.reference_spp, args.max_depth
+                "reference-{hash}-{}px-{}spp-d{}{}.exr",
+                args.size,
+                args.reference_spp,
+                args.max_depth,
+                if args.background > 0.0 {
+                    format!("-bg{}", args.background)
+                } else {
+                    String::new()
+                }
             ));
             if !cached.is_file() {
                 eprintln!(
@@ -392,12 +437,11 @@ pub fn run(args: &ConvergenceArgs) -> Result<()> {
         }
     };
     let spps = spp_ladder(args.max_spp);
-    let mut runners = vec![
-        Runner::InProcess(Mode::Classic),
-        Runner::InProcess(Mode::Wavefront),
-        Runner::InProcess(Mode::Clustered),
-    ];
+    let mut runners: Vec<Runner> = args.modes.iter().map(|&m| Runner::InProcess(m)).collect();
     runners.extend(args.workers.iter().map(|&n| Runner::Farm(n)));
+    if args.adaptive {
+        runners.push(Runner::Adaptive(ADAPTIVE_TARGETS));
+    }
     let mut curves = Vec::new();
     for runner in runners {
         curves.push(measure(&prepared, &base, runner, &spps, &reference, cores)?);

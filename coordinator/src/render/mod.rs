@@ -8,6 +8,7 @@
 //! paths; the film receives each pass's samples in path order, so every pixel sums its
 //! samples in increasing sample order whatever the mode, the thread count or the pass size.
 
+pub mod adaptive;
 pub mod classic;
 pub mod path;
 pub mod wavefront;
@@ -90,6 +91,8 @@ pub struct RenderSettings {
     /// Do the work the skips avoid (`--no-skip`): a dark scene is traced, shadow rays toward
     /// culled light samples are traced. For tests: the image must not change.
     pub no_skip: bool,
+    /// Adaptive sampling: pixels stop at their target error (`spp` is then the cap).
+    pub adaptive: Option<adaptive::Adaptive>,
 }
 
 impl Default for RenderSettings {
@@ -111,6 +114,7 @@ impl Default for RenderSettings {
             max_paths_in_flight: 1 << 20,
             light_sampling: LightSampling::Mis,
             no_skip: false,
+            adaptive: None,
         }
     }
 }
@@ -237,6 +241,14 @@ impl RenderSettings {
                 1.0 / MIN_RELATIVE_RESOLUTION
             ));
         }
+        if let Some(a) = self.adaptive
+            && (!a.target_error.is_finite() || a.target_error < 0.0 || a.min_spp == 0)
+        {
+            return bad(format!(
+                "--target-error {} must be finite and non-negative, --min-spp {} at least 1",
+                a.target_error, a.min_spp
+            ));
+        }
         if self.max_paths_in_flight == 0 {
             return bad("paths in flight must be at least 1".into());
         }
@@ -266,20 +278,8 @@ pub fn render(
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<RenderOutput, RenderError> {
     settings.validate(&prepared.scene)?;
-    let pixel_order = tile_order(settings.width, settings.height);
-    let ctx = ShadingContext {
-        pixel_order: &pixel_order,
-        scene: &prepared.scene,
-        lights: &prepared.lights,
-        camera: settings.camera(prepared),
-        width: settings.width,
-        max_depth: settings.max_depth,
-        rr_depth: settings.rr_depth,
-        background: settings.background,
-        seed: settings.seed,
-        light_sampling: settings.light_sampling,
-        no_skip: settings.no_skip,
-    };
+    let tiles = tile_order(settings.width, settings.height);
+    let camera = settings.camera(prepared);
     let pixels = u64::from(settings.width) * u64::from(settings.height);
     let total = pixels * u64::from(settings.spp);
     let mut film = Film::new(settings.width, settings.height);
@@ -300,39 +300,106 @@ pub fn render(
         stats.finish(start.elapsed().as_secs_f64());
         return Ok(RenderOutput { film, stats });
     }
-    let mut first = 0u64;
-    while first < total {
-        let count = (total - first).min(settings.max_paths_in_flight as u64);
-        let range = first..first + count;
-        let samples = match settings.mode {
-            Mode::Classic => classic::render_pass(&ctx, &prepared.bvh, range, &mut stats),
-            Mode::Wavefront | Mode::Clustered => wavefront::render_pass(
+    // Rounds: all pixels for the first samples, then (adaptive only) the pixels whose error
+    // is still above the target, each round doubling their samples up to `spp`.
+    let mut active = tiles.clone();
+    let mut count = match settings.adaptive {
+        Some(a) => a.min_spp.clamp(1, settings.spp),
+        None => settings.spp,
+    };
+    let mut done = 0u64;
+    let mut sample_base = 0u32;
+    loop {
+        let ctx = ShadingContext {
+            pixel_order: &active,
+            sample_base,
+            scene: &prepared.scene,
+            lights: &prepared.lights,
+            camera,
+            width: settings.width,
+            max_depth: settings.max_depth,
+            rr_depth: settings.rr_depth,
+            background: settings.background,
+            seed: settings.seed,
+            light_sampling: settings.light_sampling,
+            no_skip: settings.no_skip,
+        };
+        let round = active.len() as u64 * u64::from(count);
+        let mut first = 0u64;
+        while first < round {
+            let n = (round - first).min(settings.max_paths_in_flight as u64);
+            let samples = render_pass(
                 &ctx,
                 settings,
+                prepared,
                 backend,
-                wavefront::SceneFacts {
-                    bounds: prepared.bounds,
-                    bvh_bytes: prepared.bvh.memory_bytes(),
-                },
-                range,
+                first..first + n,
                 &mut stats,
-            )?,
-        };
-        for (pixel, radiance, alpha) in samples {
-            if radiance.is_finite() {
-                film.add(pixel, radiance, alpha);
-            } else {
-                stats.totals.nonfinite_samples += 1;
-                film.add(pixel, Vec3::ZERO, alpha);
+            )?;
+            for (pixel, radiance, alpha) in samples {
+                if radiance.is_finite() {
+                    film.add(pixel, radiance, alpha);
+                } else {
+                    stats.totals.nonfinite_samples += 1;
+                    film.add(pixel, Vec3::ZERO, alpha);
+                }
             }
+            stats.totals.passes += 1;
+            stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(n);
+            first += n;
+            done += n;
+            progress(done, total);
         }
-        stats.totals.passes += 1;
-        stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(count);
-        first += count;
-        progress(first, total);
+        let Some(adaptive) = settings.adaptive else {
+            break;
+        };
+        let a = stats.totals.adaptive.get_or_insert_default();
+        a.rounds += 1;
+        a.samples = done;
+        sample_base += count;
+        if sample_base >= settings.spp {
+            break;
+        }
+        active = adaptive::unconverged(&film, &active, &adaptive);
+        if active.is_empty() {
+            break;
+        }
+        count = sample_base.min(settings.spp - sample_base);
     }
+    if let Some(a) = &mut stats.totals.adaptive {
+        a.samples_saved = total - done;
+        a.pixels_stopped_early = (0..pixels as u32)
+            .filter(|&p| film.samples(p) < settings.spp)
+            .count() as u64;
+    }
+    progress(total, total);
     stats.finish(start.elapsed().as_secs_f64());
     Ok(RenderOutput { film, stats })
+}
+
+/// One pass of the paths numbered `range` in the loop of `settings.mode`.
+fn render_pass(
+    ctx: &ShadingContext,
+    settings: &RenderSettings,
+    prepared: &Prepared,
+    backend: &dyn TraceBackend,
+    range: std::ops::Range<u64>,
+    stats: &mut RenderStats,
+) -> Result<Vec<PathSample>, TraceError> {
+    Ok(match settings.mode {
+        Mode::Classic => classic::render_pass(ctx, &prepared.bvh, range, stats),
+        Mode::Wavefront | Mode::Clustered => wavefront::render_pass(
+            ctx,
+            settings,
+            backend,
+            wavefront::SceneFacts {
+                bounds: prepared.bounds,
+                bvh_bytes: prepared.bvh.memory_bytes(),
+            },
+            range,
+            stats,
+        )?,
+    })
 }
 
 /// A finished path: its pixel, its radiance and its alpha (1 if the camera ray hit).

@@ -100,8 +100,11 @@ pub struct ShadeResult {
 
 /// Everything shading reads; shared by all paths of a render.
 pub struct ShadingContext<'a> {
-    /// Pixels in camera-ray order ([`super::tile_order`]).
+    /// Pixels in camera-ray order ([`super::tile_order`]; in adaptive rounds, the pixels
+    /// still sampling, in that order).
     pub pixel_order: &'a [u32],
+    /// The first sample index of the round: path `p` is sample `sample_base + p / pixels`.
+    pub sample_base: u32,
     /// The scene.
     pub scene: &'a Scene,
     /// Its lights.
@@ -126,11 +129,14 @@ pub struct ShadingContext<'a> {
 }
 
 impl ShadingContext<'_> {
-    /// The path numbered `p` (sample `p / pixels` of the pixel of rank `p % pixels` in tile
-    /// order) and its camera ray.
+    /// The path numbered `p` (sample `sample_base + p / pixels` of the pixel of rank
+    /// `p % pixels` in `pixel_order`) and its camera ray.
     pub fn numbered_path(&self, p: u64) -> (PathState, Ray) {
         let pixels = self.pixel_order.len() as u64;
-        self.camera_path(self.pixel_order[(p % pixels) as usize], (p / pixels) as u32)
+        self.camera_path(
+            self.pixel_order[(p % pixels) as usize],
+            self.sample_base + (p / pixels) as u32,
+        )
     }
 
     /// The path of sample `sample` of pixel `pixel` and its camera ray (depth 0).
