@@ -31,6 +31,8 @@ pub struct Bsdf {
     alpha: f32,
     has_diffuse: bool,
     has_specular: bool,
+    /// Evaluate the GGX terms even without a lobe (the skip forced off; they add zero).
+    force_ggx: bool,
 }
 
 /// A sampled direction with its BSDF value and pdf.
@@ -70,12 +72,24 @@ impl Bsdf {
             alpha: (surface.roughness * surface.roughness).max(MIN_ALPHA),
             has_diffuse: m < 1.0 && c.max_element() > 0.0,
             has_specular: f90 > 0.0,
+            force_ggx: false,
         }
     }
 
-    /// Whether the BSDF has a GGX lobe (F₉₀ > 0): without one, no GGX term is evaluated.
-    pub fn has_specular(&self) -> bool {
-        self.has_specular
+    /// This BSDF with its GGX terms evaluated even where it has no GGX lobe (`--no-skip`):
+    /// they are then multiplied by a zero Fresnel term and a zero lobe probability, so the
+    /// values are the same bits.
+    pub fn forcing_ggx(self) -> Bsdf {
+        Bsdf {
+            force_ggx: true,
+            ..self
+        }
+    }
+
+    /// Whether GGX terms are evaluated: the BSDF has a GGX lobe (F₉₀ > 0), or they are
+    /// forced.
+    pub fn evaluates_ggx(&self) -> bool {
+        self.has_specular || self.force_ggx
     }
 
     /// GGX D written as `1 / (π α² ((x² + y²)/α² + z²)²)`, which avoids the cancellation of
@@ -122,7 +136,7 @@ impl Bsdf {
             return Vec3::ZERO;
         }
         let vh = wo.dot(h).max(0.0);
-        let spec = if self.has_specular {
+        let spec = if self.has_specular || self.force_ggx {
             schlick(self.f0, self.f90, vh)
                 * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))))
         } else {
@@ -146,6 +160,10 @@ impl Bsdf {
             return 0.0;
         }
         let ps = self.spec_prob(wo);
+        if ps == 0.0 && !self.force_ggx {
+            // No GGX lobe is ever sampled: no GGX term to evaluate.
+            return cosine_hemisphere_pdf(wi.z);
+        }
         // Visible-normal pdf of h, mapped through reflection: D_wo(h) / (4 wo·h).
         let spec_pdf = self.g1(wo) * self.d(h) / (4.0 * wo.z);
         ps * spec_pdf + (1.0 - ps) * cosine_hemisphere_pdf(wi.z)

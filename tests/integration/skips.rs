@@ -25,7 +25,7 @@ fn rgb_bits(film: &clustrace_common::film::Film) -> Vec<u32> {
 }
 
 /// The furnace's walls are purely Lambertian (specular factor 0) and untextured: no shading
-/// point evaluates GGX or reads a texture.
+/// point evaluates GGX or reads a texture; forced off, the image is the same bits.
 #[test]
 fn an_all_diffuse_untextured_scene_evaluates_no_ggx_and_reads_no_texture() {
     let prepared = Prepared::new(procedural::furnace(0.5, 1.0).to_scene());
@@ -35,6 +35,14 @@ fn an_all_diffuse_untextured_scene_evaluates_no_ggx_and_reads_no_texture() {
         assert_eq!(w.ggx_points, 0, "{mode:?}: {w:?}");
         assert!(w.ggx_skipped > 1000, "{mode:?}: {w:?}");
         assert_eq!(w.texture_lookups, 0, "{mode:?}: {w:?}");
+    }
+    // Forced off, GGX is evaluated at every point, multiplied by zero: the same bits.
+    for mode in [Mode::Classic, Mode::Clustered] {
+        let (skipped, _) = render_film(&prepared, &settings(mode, false), 2);
+        let (forced, stats) = render_film(&prepared, &settings(mode, true), 2);
+        assert_eq!(stats.totals.work.ggx_skipped, 0, "{mode:?}");
+        assert!(stats.totals.work.ggx_points > 1000, "{mode:?}");
+        assert_eq!(rgb_bits(&skipped), rgb_bits(&forced), "{mode:?}");
     }
     // The Cornell box's materials have glTF's default specular lobe: GGX is evaluated.
     let cornell = Prepared::new(procedural::cornell_box().to_scene());

@@ -12,6 +12,7 @@ use clustrace_common::procedural::{self, SceneBuilder};
 use clustrace_common::ray::Ray;
 use clustrace_common::rng::PathKey;
 use clustrace_common::scene::Scene;
+use clustrace_common::texture::{Texture, TextureRef, Wrap};
 use clustrace_coordinator::bench::convergence::image_error;
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
 use clustrace_tests::render_film;
@@ -221,6 +222,25 @@ fn degenerate_triangles_normals_and_uvs_never_reach_the_film_as_nan() {
         scene.uvs.push([Vec2::NAN; 3]);
         scene.material_of.push(0);
     }
+    // A texture on the walls' material, so the non-finite UVs are sampled.
+    scene.textures.push(Texture {
+        width: 2,
+        height: 2,
+        texels: vec![
+            glam::Vec4::ONE,
+            glam::Vec4::splat(0.5),
+            glam::Vec4::splat(0.2),
+            glam::Vec4::ONE,
+        ],
+        wrap_s: Wrap::Repeat,
+        wrap_t: Wrap::MirroredRepeat,
+    });
+    for m in &mut scene.materials {
+        m.base_color_tex = Some(TextureRef {
+            index: 0,
+            transform: TextureRef::IDENTITY,
+        });
+    }
     // Zero-length normals and non-finite UVs on visible walls.
     for i in 0..6 {
         scene.normals[i] = [Vec3::ZERO, Vec3::NAN, Vec3::ZERO];
@@ -233,6 +253,10 @@ fn degenerate_triangles_normals_and_uvs_never_reach_the_film_as_nan() {
         };
         let (film, stats) = render_film(&Prepared::new(scene.clone()), &settings, 2);
         assert_eq!(stats.totals.nonfinite_samples, 0, "{mode:?}");
+        assert!(
+            stats.totals.work.texture_lookups > 0,
+            "{mode:?}: the texture is read"
+        );
         let pixels = film.pixels();
         assert!(pixels.iter().flatten().all(|v| v.is_finite()), "{mode:?}");
         assert!(

@@ -8,7 +8,11 @@
 //! image's brightness, not their own (which would keep them sampling forever for an error
 //! nobody sees). A pixel needs `min_spp` samples before it may stop, and a pixel whose samples
 //! are all equal so far (zero variance: all black, say) needs four times that, so that a
-//! rare bright path is not ruled out after a few dark ones.
+//! rare bright path is not ruled out after a few dark ones. A pixel stops only with its
+//! eight neighbours below the target too.
+//!
+//! Stopping on the samples' own error estimate is not unbiased: a pixel whose samples
+//! happened to agree stops early with a value off the truth (measured in BENCHMARKS.md).
 
 use serde::Serialize;
 
@@ -39,20 +43,39 @@ pub struct AdaptiveStats {
 /// Floor of the error's denominator, as a fraction of the image's mean luminance.
 pub const DARK_FLOOR: f64 = 0.05;
 
-/// The pixels of `active` that have not reached the target, in their order.
+/// The pixels of `active` that have not reached the target, in their order. A pixel stops
+/// only when it and its eight neighbours are all below the target: an edge pixel whose few
+/// samples happen to agree (all sky, say) is held back by its neighbours' variance.
 pub fn unconverged(film: &Film, active: &[u32], a: &Adaptive) -> Vec<u32> {
-    let pixels = film.width * film.height;
+    let (w, h) = (film.width, film.height);
+    let pixels = w * h;
     let image_mean =
         (0..pixels).map(|p| film.mean_and_error(p).0).sum::<f64>() / f64::from(pixels.max(1));
     let floor = (DARK_FLOOR * image_mean).max(1e-12);
-    active
-        .iter()
-        .copied()
-        .filter(|&p| {
+    // Each pixel's own verdict: still above the target (or short of its minimum samples).
+    let open: Vec<bool> = (0..pixels)
+        .map(|p| {
             let n = film.samples(p);
             let (mean, err) = film.mean_and_error(p);
             let needed = if err == 0.0 { 4 * a.min_spp } else { a.min_spp };
             n < needed || err / mean.max(floor) >= f64::from(a.target_error)
+        })
+        .collect();
+    active
+        .iter()
+        .copied()
+        .filter(|&p| {
+            let (x, y) = ((p % w) as i64, (p / w) as i64);
+            (-1..=1).any(|dy| {
+                (-1..=1).any(|dx| {
+                    let (nx, ny) = (x + dx, y + dy);
+                    nx >= 0
+                        && ny >= 0
+                        && nx < i64::from(w)
+                        && ny < i64::from(h)
+                        && open[(ny * i64::from(w) + nx) as usize]
+                })
+            })
         })
         .collect()
 }

@@ -123,8 +123,8 @@ pub struct ShadingContext<'a> {
     pub seed: u64,
     /// How direct light is estimated.
     pub light_sampling: LightSampling,
-    /// Do the work skips would avoid (`--no-skip`): shadow rays toward culled light samples
-    /// are traced, adding nothing.
+    /// Do the work skips would avoid (`--no-skip`): GGX terms are evaluated without a lobe,
+    /// shadow rays toward culled light samples are traced; both add nothing.
     pub no_skip: bool,
 }
 
@@ -204,8 +204,11 @@ impl ShadingContext<'_> {
             (-hp.ng, -hp.ns)
         };
         let frame = Frame::from_normal(ns);
-        let bsdf = Bsdf::new(&hp.surface);
-        if bsdf.has_specular() {
+        let bsdf = match self.no_skip {
+            false => Bsdf::new(&hp.surface),
+            true => Bsdf::new(&hp.surface).forcing_ggx(),
+        };
+        if bsdf.evaluates_ggx() {
             state.work.ggx_points += 1;
         } else {
             state.work.ggx_skipped += 1;
