@@ -145,3 +145,32 @@ fn adaptive_pixels_equal_the_uniform_render_at_the_spp_where_they_stopped() {
         }
     }
 }
+
+/// Emitters of zero emission are not in the light set, so no light sample goes to them: a
+/// Cornell box with one more "light" of emission 0 has the same lights, samples the same
+/// points and renders the same bits.
+#[test]
+fn zero_emission_lights_are_never_sampled() {
+    use clustrace_common::material::Material;
+    let base = procedural::cornell_box().to_scene();
+    let mut dim = base.clone();
+    dim.materials.push(Material {
+        emissive: glam::Vec3::ZERO,
+        ..Material::default()
+    });
+    let m = (dim.materials.len() - 1) as u32;
+    // Far outside the box, where no path can reach it.
+    dim.push_flat_triangle(
+        [
+            glam::Vec3::new(50.0, 50.0, 50.0),
+            glam::Vec3::new(51.0, 50.0, 50.0),
+            glam::Vec3::new(50.0, 51.0, 50.0),
+        ],
+        m,
+    );
+    let (a, b) = (Prepared::new(base), Prepared::new(dim));
+    assert_eq!(a.lights.len(), b.lights.len());
+    let (fa, _) = render_film(&a, &settings(Mode::Clustered, false), 2);
+    let (fb, _) = render_film(&b, &settings(Mode::Clustered, false), 2);
+    assert_eq!(rgb_bits(&fa), rgb_bits(&fb));
+}
