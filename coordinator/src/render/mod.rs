@@ -372,7 +372,10 @@ pub fn render(
             .filter(|&p| film.samples(p) < settings.spp)
             .count() as u64;
     }
-    progress(total, total);
+    if done < total {
+        // Adaptive sampling stopped early: the render is complete all the same.
+        progress(total, total);
+    }
     stats.finish(start.elapsed().as_secs_f64());
     Ok(RenderOutput { film, stats })
 }
