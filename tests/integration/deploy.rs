@@ -218,8 +218,11 @@ fn compose_renders_the_in_process_image_with_one_two_and_three_workers() {
         let farm = p.stats(&stats);
         let workers = farm["workers"].as_array().expect("workers");
         assert_eq!(workers.len(), n as usize, "{farm}");
+        // Every worker traced: an accepted result, or one a backup had beaten.
         assert!(
-            workers.iter().all(|w| w["tasks"].as_u64() > Some(0)),
+            workers.iter().all(|w| {
+                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0) > 0
+            }),
             "{farm}"
         );
         p.compose_ok(&["down", "-v", "--remove-orphans", "-t", "1"]);
