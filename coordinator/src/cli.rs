@@ -51,6 +51,7 @@ pub enum Command {
 /// Options of `clustrace render`.
 #[derive(Debug, Clone, clap::Args, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
+#[command(args_override_self = true)]
 pub struct RenderArgs {
     /// The scene: a .gltf or .glb file.
     pub scene: PathBuf,
@@ -137,6 +138,16 @@ pub struct RenderArgs {
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
+    /// Print nothing but errors: no progress bar, no warnings.
+    #[arg(short, long, conflicts_with = "verbose")]
+    #[serde(default)]
+    pub quiet: bool,
+    /// Read options from this TOML file: keys are the long flags in snake_case
+    /// (`spp = 64`, `mode = "clustered"`, `no_skip = true`, `workers = 2`); flags given on
+    /// the command line override it. The scene itself is given on the command line.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
     /// Farm: serve this job to workers, or start local ones.
     #[command(flatten)]
     #[serde(skip)]
@@ -360,9 +371,20 @@ impl RenderArgs {
 
 /// Runs `clustrace` with the process's arguments; errors are printed with their causes.
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let verbose = matches!(&cli.command, Command::Render(a) if a.verbose);
-    init_logging(verbose);
+    let args = match with_config(std::env::args_os().collect()) {
+        Ok(args) => args,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let cli = Cli::parse_from(args);
+    let level = match &cli.command {
+        Command::Render(a) if a.verbose => "info",
+        Command::Render(a) if a.quiet => "error",
+        _ => "warn",
+    };
+    init_logging(level);
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -372,8 +394,81 @@ pub fn main() -> ExitCode {
     }
 }
 
-fn init_logging(verbose: bool) {
-    let default = if verbose { "info" } else { "warn" };
+/// `args` with the options of `render --config FILE` inserted after `render`, before the
+/// command line's own, so that the command line's flags (which override earlier ones) win.
+pub fn with_config(args: Vec<std::ffi::OsString>) -> Result<Vec<std::ffi::OsString>> {
+    if args.get(1).and_then(|a| a.to_str()) != Some("render") {
+        return Ok(args);
+    }
+    let mut path = None;
+    for (i, a) in args.iter().enumerate().skip(2) {
+        match a.to_str() {
+            Some("--config") => path = args.get(i + 1).cloned(),
+            Some(s) if s.starts_with("--config=") => path = Some(s["--config=".len()..].into()),
+            _ => {}
+        }
+    }
+    let Some(path) = path else {
+        return Ok(args);
+    };
+    let path = PathBuf::from(path);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the config file {}", path.display()))?;
+    let table: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: not valid TOML", path.display()))?;
+    let command = <RenderArgs as clap::Args>::augment_args(clap::Command::new("render"));
+    let mut flags = Vec::new();
+    for (key, value) in &table {
+        let long = key.replace('_', "-");
+        let Some(arg) = command
+            .get_arguments()
+            .find(|a| a.get_long() == Some(long.as_str()))
+        else {
+            bail!(
+                "{}: unknown option '{key}' (the scene goes on the command line)",
+                path.display()
+            );
+        };
+        if long == "config" {
+            bail!("{}: a config file cannot name another", path.display());
+        }
+        let is_flag = matches!(arg.get_action(), clap::ArgAction::SetTrue);
+        let text = match value {
+            toml::Value::Boolean(b) if is_flag => {
+                if *b {
+                    flags.push(format!("--{long}").into());
+                }
+                continue;
+            }
+            toml::Value::String(s) => s.clone(),
+            toml::Value::Integer(i) => i.to_string(),
+            toml::Value::Float(f) => f.to_string(),
+            toml::Value::Array(items) => items
+                .iter()
+                .map(|v| match v {
+                    toml::Value::String(s) => s.clone(),
+                    other => other.to_string(),
+                })
+                .collect::<Vec<_>>()
+                .join(","),
+            other => bail!(
+                "{}: '{key}' = {other}: not a value this option takes",
+                path.display()
+            ),
+        };
+        if is_flag {
+            bail!("{}: '{key}' is a switch: true or false", path.display());
+        }
+        flags.push(format!("--{long}={text}").into());
+    }
+    let mut out = args[..2].to_vec();
+    out.extend(flags);
+    out.extend(args[2..].iter().cloned());
+    Ok(out)
+}
+
+fn init_logging(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt()
@@ -462,7 +557,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
     );
     let features = clustrace_common::features::SceneFeatures::of(&prepared.scene);
     tracing::info!("{}: {}", args.scene.display(), features.summary());
-    let bar = std::io::stderr().is_terminal().then(|| {
+    let bar = (std::io::stderr().is_terminal() && !args.quiet).then(|| {
         let bar = indicatif::ProgressBar::new(
             u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
         );

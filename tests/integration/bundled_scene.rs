@@ -95,3 +95,57 @@ fn render_command_writes_exr_png_and_stats() {
     assert!(leftovers.is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `render --config FILE` reads the options from TOML and flags on the command line override
+/// them; an unknown key is refused by name before anything is written.
+#[test]
+fn a_toml_config_gives_the_options_and_flags_override_it() {
+    let dir = std::env::temp_dir().join(format!("clustrace-config-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let config = dir.join("render.toml");
+    std::fs::write(
+        &config,
+        "spp = 2\nwidth = 16\nheight = 12\nmode = \"classic\"\nno_skip = true\nbackground = \"0.1,0.2,0.3\"\n",
+    )
+    .expect("config");
+    let (out, stats) = (dir.join("c.exr"), dir.join("c.json"));
+    let status = std::process::Command::new(binary("clustrace"))
+        .arg("render")
+        .arg(repo_root().join("scenes/cornell-box.gltf"))
+        .arg("-o")
+        .arg(&out)
+        .arg("--config")
+        .arg(&config)
+        .args(["--width", "8", "--quiet", "--stats-json"])
+        .arg(&stats)
+        .status()
+        .expect("run");
+    assert!(status.success());
+    let (w, h, _) = clustrace_common::film::read_exr(&out).expect("exr");
+    assert_eq!(
+        (w, h),
+        (8, 12),
+        "width from the command line, height from the file"
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    assert_eq!(s["mode"], "classic");
+    assert_eq!(s["depths"][0]["closest"]["rays"], 8 * 12 * 2);
+
+    std::fs::write(&config, "sppp = 2\n").expect("config");
+    let bad = dir.join("bad.exr");
+    let output = std::process::Command::new(binary("clustrace"))
+        .arg("render")
+        .arg(repo_root().join("scenes/cornell-box.gltf"))
+        .arg("-o")
+        .arg(&bad)
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .expect("run");
+    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("unknown option 'sppp'"), "{err}");
+    assert!(!bad.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -217,14 +217,19 @@ fn compose_renders_the_in_process_image_with_one_two_and_three_workers() {
         );
         let farm = p.stats(&stats);
         let workers = farm["workers"].as_array().expect("workers");
-        assert_eq!(workers.len(), n as usize, "{farm}");
+        // By container name: a worker whose connection broke under load and that dialled
+        // again is listed twice, under the same name.
+        let mut traced = std::collections::BTreeMap::new();
+        for w in workers {
+            let work =
+                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0);
+            *traced
+                .entry(w["name"].as_str().unwrap_or("").to_string())
+                .or_insert(0) += work;
+        }
+        assert_eq!(traced.len(), n as usize, "{farm}");
         // Every worker traced: an accepted result, or one a backup had beaten.
-        assert!(
-            workers.iter().all(|w| {
-                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0) > 0
-            }),
-            "{farm}"
-        );
+        assert!(traced.values().all(|&t| t > 0), "{farm}");
         p.compose_ok(&["down", "-v", "--remove-orphans", "-t", "1"]);
     }
 }
