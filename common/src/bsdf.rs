@@ -46,6 +46,12 @@ pub struct BsdfSample {
     pub pdf: f32,
 }
 
+/// F₉₀ of the metallic-roughness model with specular factor `s` and metalness `m`: zero
+/// exactly when the surface has no GGX lobe.
+pub fn specular_f90(s: f32, m: f32) -> f32 {
+    s + (1.0 - s) * m
+}
+
 fn schlick(f0: Vec3, f90: f32, cos: f32) -> Vec3 {
     let k = (1.0 - cos).clamp(0.0, 1.0).powi(5);
     f0 + (Vec3::splat(f90) - f0) * k
@@ -62,7 +68,7 @@ impl Bsdf {
         let c = surface.base_color;
         let s = surface.specular;
         let f0 = Vec3::splat(0.04 * s).lerp(c, m);
-        let f90 = s + (1.0 - s) * m;
+        let f90 = specular_f90(s, m);
         Bsdf {
             diffuse: c * (1.0 - m),
             f0,

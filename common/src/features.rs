@@ -7,6 +7,7 @@ use std::f32::consts::PI;
 
 use serde::Serialize;
 
+use crate::bsdf::specular_f90;
 use crate::light::luminance;
 use crate::sampling::triangle_area;
 use crate::scene::Scene;
@@ -58,8 +59,7 @@ impl SceneFeatures {
             {
                 textures.insert(t.index);
             }
-            let f90 = mat.specular + (1.0 - mat.specular) * mat.metallic;
-            if f90 > 0.0 {
+            if specular_f90(mat.specular, mat.metallic) > 0.0 {
                 f.specular_materials += 1;
                 f.smooth_specular_materials += u64::from(mat.roughness < SMOOTH_ROUGHNESS);
             } else {

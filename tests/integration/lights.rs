@@ -50,6 +50,33 @@ fn plane_under(light: PunctualLight) -> Scene {
     scene
 }
 
+/// Renders `scene` with direct light only at `w`×`h` and `spp`, and pairs each pixel's value
+/// with the camera ray through its centre (camera `desc`).
+fn direct_pixels(
+    scene: Scene,
+    desc: &CameraDesc,
+    (w, h): (u32, u32),
+    spp: u32,
+) -> Vec<(clustrace_common::ray::Ray, [f32; 4])> {
+    let settings = RenderSettings {
+        width: w,
+        height: h,
+        spp,
+        max_depth: 1,
+        ..RenderSettings::default()
+    };
+    let (film, _) = render_film(&Prepared::new(scene), &settings, 2);
+    let camera = clustrace_common::camera::Camera::new(desc, w, h);
+    film.pixels()
+        .into_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let (x, y) = ((i as u32 % w) as f32 + 0.5, (i as u32 / w) as f32 + 0.5);
+            (camera.ray(x, y), p)
+        })
+        .collect()
+}
+
 fn mean_radiance(scene: Scene) -> f64 {
     let prepared = Prepared::new(scene);
     let settings = RenderSettings {
@@ -142,7 +169,6 @@ fn a_plane_lit_at_grazing_angles_has_no_acne() {
 /// centre (acne would blacken pixels across the lit side), and the far side is black.
 #[test]
 fn a_sphere_lit_from_the_side_has_no_acne() {
-    use clustrace_common::camera::Camera;
     use clustrace_common::procedural::SceneBuilder;
     let mut b = SceneBuilder::default();
     let m = b.material(grey());
@@ -158,19 +184,8 @@ fn a_sphere_lit_from_the_side_has_no_acne() {
         direction: travel,
         irradiance: Vec3::splat(2.0),
     });
-    let (w, h) = (48u32, 48u32);
-    let settings = RenderSettings {
-        width: w,
-        height: h,
-        spp: 16,
-        max_depth: 1,
-        ..RenderSettings::default()
-    };
-    let (film, _) = render_film(&Prepared::new(scene), &settings, 2);
-    let camera = Camera::new(&desc, w, h);
     let (mut lit, mut dark) = (0, 0);
-    for (i, p) in film.pixels().iter().enumerate() {
-        let ray = camera.ray((i as u32 % w) as f32 + 0.5, (i as u32 / w) as f32 + 0.5);
+    for (i, (ray, p)) in direct_pixels(scene, &desc, (48, 48), 16).iter().enumerate() {
         // The ray's hit on the unit sphere, if it hits well inside the silhouette.
         let b = ray.origin.dot(ray.dir);
         let disc = b * b - (ray.origin.length_squared() - 1.0);
@@ -216,7 +231,6 @@ fn polygon_irradiance(p: Vec3, n: Vec3, vertices: &[Vec3], le: f64) -> f64 {
 /// agrees with the closed form at the pixel centres within 1 %.
 #[test]
 fn a_quad_light_over_a_plane_matches_lamberts_formula() {
-    use clustrace_common::camera::Camera;
     let mut scene = grey_plane(10.0);
     let le = 4.0f32;
     scene.materials.push(Material {
@@ -240,24 +254,14 @@ fn a_quad_light_over_a_plane_matches_lamberts_formula() {
         "the light faces the plane"
     );
     let desc = scene.cameras[0];
-    let (w, h) = (16u32, 16u32);
-    let settings = RenderSettings {
-        width: w,
-        height: h,
-        spp: 256,
-        max_depth: 1,
-        ..RenderSettings::default()
-    };
-    let (film, _) = render_film(&Prepared::new(scene), &settings, 2);
-    let camera = Camera::new(&desc, w, h);
     let (mut got, mut expected) = (0.0f64, 0.0f64);
-    for (i, px) in film.pixels().iter().enumerate() {
-        let ray = camera.ray((i as u32 % w) as f32 + 0.5, (i as u32 / w) as f32 + 0.5);
+    let pixels = direct_pixels(scene, &desc, (16, 16), 256);
+    for (ray, px) in &pixels {
         let p = ray.origin + ray.dir * (-ray.origin.y / ray.dir.y);
         expected += f64::from(0.5 / PI) * polygon_irradiance(p, Vec3::Y, &quad, f64::from(le));
         got += f64::from(px[1]);
     }
-    let n = f64::from(w * h);
+    let n = pixels.len() as f64;
     let (got, expected) = (got / n, expected / n);
     assert!(expected > 0.05, "the light must matter: {expected}");
     assert!(

@@ -49,16 +49,15 @@ pub const DARK_FLOOR: f64 = 0.05;
 pub fn unconverged(film: &Film, active: &[u32], a: &Adaptive) -> Vec<u32> {
     let (w, h) = (film.width, film.height);
     let pixels = w * h;
-    let image_mean =
-        (0..pixels).map(|p| film.mean_and_error(p).0).sum::<f64>() / f64::from(pixels.max(1));
+    let stats: Vec<(f64, f64)> = (0..pixels).map(|p| film.mean_and_error(p)).collect();
+    let image_mean = stats.iter().map(|s| s.0).sum::<f64>() / f64::from(pixels.max(1));
     let floor = (DARK_FLOOR * image_mean).max(1e-12);
     // Each pixel's own verdict: still above the target (or short of its minimum samples).
     let open: Vec<bool> = (0..pixels)
         .map(|p| {
-            let n = film.samples(p);
-            let (mean, err) = film.mean_and_error(p);
+            let (mean, err) = stats[p as usize];
             let needed = if err == 0.0 { 4 * a.min_spp } else { a.min_spp };
-            n < needed || err / mean.max(floor) >= f64::from(a.target_error)
+            film.samples(p) < needed || err / mean.max(floor) >= f64::from(a.target_error)
         })
         .collect();
     active
