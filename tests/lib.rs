@@ -49,7 +49,7 @@ pub fn render_film(
     let pool = rayon_pool(threads);
     let backend = LocalBackend::new(prepared.bvh.clone());
     let out = pool
-        .install(|| render::render(prepared, settings, &backend, &|_, _| {}))
+        .install(|| render::render(prepared, settings, &backend, &render::Silent))
         .expect("render");
     (out.film, out.stats)
 }

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use glam::Vec3;
 
-use clustrace_common::film;
+use clustrace_common::film::{self, Aov};
 use clustrace_common::gltf_load;
 use clustrace_common::trace::Traversal;
 
@@ -135,6 +135,27 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 16)]
     #[serde(default)]
     pub min_spp: u32,
+    /// Extra EXR channels, comma-separated: albedo (albedo.R/G/B), normal (N.X/Y/Z, world
+    /// space, facing the camera) and depth (Z, distance from the camera; infinite where
+    /// nothing was hit), each the mean over the pixel's samples of what the camera ray hit.
+    #[arg(long, value_delimiter = ',', value_parser = parse_aov, value_name = "AOVS")]
+    #[serde(skip)]
+    pub aov: Vec<Aov>,
+    /// Write the image so far (the EXR and the PNG) after every N passes, while rendering.
+    #[arg(long, value_name = "N")]
+    #[serde(default)]
+    pub preview_every: Option<u64>,
+    /// Save the film and the render's position to DIR after every pass (atomically), so that
+    /// --resume DIR can continue after a crash.
+    #[arg(long, value_name = "DIR")]
+    #[serde(default)]
+    pub checkpoint: Option<PathBuf>,
+    /// Continue the render checkpointed in DIR (and keep checkpointing there): the image is
+    /// the one an uninterrupted render gives. The options that shape the image must be the
+    /// ones it was saved with; the mode, threads and farm may differ.
+    #[arg(long, value_name = "DIR", conflicts_with = "checkpoint")]
+    #[serde(default)]
+    pub resume: Option<PathBuf>,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -257,6 +278,7 @@ impl FarmArgs {
                 ..FarmConfig::default()
             },
             tls,
+            farm_slot: None,
         })
     }
 }
@@ -304,6 +326,10 @@ impl Default for TraversalArg {
     fn default() -> Self {
         TraversalArg(Traversal::PerRay)
     }
+}
+
+fn parse_aov(s: &str) -> std::result::Result<Aov, String> {
+    Aov::parse(s).ok_or_else(|| format!("expected albedo, normal or depth, got '{s}'"))
 }
 
 fn parse_traversal(s: &str) -> std::result::Result<TraversalArg, String> {
@@ -364,6 +390,7 @@ impl RenderArgs {
                 target_error: self.target_error,
                 min_spp: self.min_spp,
             }),
+            aovs: !self.aov.is_empty(),
             ..RenderSettings::default()
         }
     }
@@ -557,32 +584,60 @@ fn render_command(args: &RenderArgs) -> Result<()> {
     );
     let features = clustrace_common::features::SceneFeatures::of(&prepared.scene);
     tracing::info!("{}: {}", args.scene.display(), features.summary());
-    let bar = (std::io::stderr().is_terminal() && !args.quiet).then(|| {
-        let bar = indicatif::ProgressBar::new(
-            u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
-        );
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:40}] {percent}% paths, eta {eta}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        bar
+    if args.preview_every == Some(0) {
+        bail!("--preview-every must be at least 1");
+    }
+    // Checkpoints: the resumed state is read and checked before any work.
+    let ckpt_dir = args.checkpoint.as_ref().or(args.resume.as_ref());
+    let fingerprint = ckpt_dir.map(|_| {
+        crate::checkpoint::fingerprint(&crate::checkpoint::scene_digest(&prepared.scene), &settings)
     });
-    let passes = settings.max_paths_in_flight as u64;
-    let progress = {
-        let bar = bar.clone();
-        move |done: u64, total: u64| {
-            if let Some(b) = &bar {
-                b.set_position(done);
-            }
-            tracing::info!(
-                "pass {}/{} done: {done} of {total} paths",
-                done.div_ceil(passes),
-                total.div_ceil(passes)
+    let resume = match (&args.resume, &fingerprint) {
+        (Some(dir), Some(fp)) => {
+            let r = crate::checkpoint::load(dir, fp)?;
+            eprintln!(
+                "clustrace: resuming {}: {} of {} paths already rendered",
+                dir.display(),
+                r.position.done,
+                u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp)
             );
+            Some(r)
         }
+        _ => None,
     };
+    let outputs = crate::output::Outputs {
+        exr: args.output.clone(),
+        png: args.png.clone(),
+        aovs: args.aov.clone(),
+    };
+    let style = if args.quiet {
+        crate::progress::Style::Quiet
+    } else if std::io::stderr().is_terminal() {
+        crate::progress::Style::Bars
+    } else {
+        crate::progress::Style::Lines
+    };
+    let mut observers: Vec<Arc<dyn render::Observer>> =
+        vec![Arc::new(crate::progress::Progress::new(
+            style,
+            u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
+            settings.max_paths_in_flight as u64,
+            settings.max_depth,
+        ))];
+    if let Some(every) = args.preview_every {
+        observers.push(Arc::new(crate::output::Preview {
+            outputs: outputs.clone(),
+            every,
+            written: Default::default(),
+        }));
+    }
+    if let (Some(dir), Some(fp)) = (ckpt_dir, &fingerprint) {
+        observers.push(Arc::new(crate::checkpoint::Checkpointer::new(
+            dir,
+            fp.clone(),
+        )?));
+    }
+    let observer = Arc::new(render::observer::Fanout(observers));
     let prepared = Arc::new(prepared);
     let (output, farm_stats) = match farm_job {
         Some(job) => {
@@ -591,19 +646,19 @@ fn render_command(args: &RenderArgs) -> Result<()> {
                 settings.clone(),
                 job,
                 Arc::new(pool),
-                Arc::new(progress),
+                observer,
+                resume,
             )?;
             (out, Some(farm))
         }
         None => {
             let backend = LocalBackend::new(prepared.bvh.clone());
-            let out = pool.install(|| render::render(&prepared, &settings, &backend, &progress))?;
+            let out = pool.install(|| {
+                render::render_from(&prepared, &settings, &backend, &*observer, resume)
+            })?;
             (out, None)
         }
     };
-    if let Some(b) = &bar {
-        b.finish_and_clear();
-    }
     let mut stats = output.stats;
     stats.farm = farm_stats;
     stats.scene = crate::stats::SceneStats {
@@ -617,11 +672,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         bvh_build_s: prepared.bvh_build_s,
         features,
     };
-    let pixels = output.film.pixels();
-    film::write_exr(&args.output, settings.width, settings.height, &pixels)?;
-    if let Some(png) = &args.png {
-        film::write_png(png, settings.width, settings.height, &pixels)?;
-    }
+    outputs.write(&output.film)?;
     if let Some(path) = &args.stats_json {
         write_json(path, &stats)?;
     }

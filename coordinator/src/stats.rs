@@ -145,6 +145,9 @@ pub struct Totals {
     pub work: crate::render::path::ShadeWork,
     /// Paths not traced because the scene is dark (nothing emits, black background).
     pub dark_scene_paths_skipped: u64,
+    /// Paths already in the film when the render resumed from a checkpoint (0 if it did
+    /// not): the other counters cover only the work since.
+    pub resumed_at_paths: u64,
     /// Adaptive sampling's rounds and savings (only with `--adaptive`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub adaptive: Option<crate::render::adaptive::AdaptiveStats>,

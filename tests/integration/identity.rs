@@ -10,11 +10,19 @@ use clustrace_coordinator::cluster::{ClusterParams, ClusterPolicy};
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
 use clustrace_tests::{render_film, shared_scenes};
 
+/// The bits of the image, and of the AOVs when the film keeps them.
 fn bits(film: &clustrace_common::film::Film) -> Vec<u32> {
-    film.pixels()
+    let mut bits: Vec<u32> = film
+        .pixels()
         .iter()
         .flat_map(|p| p.map(f32::to_bits))
-        .collect()
+        .collect();
+    if let Some(aov) = film.aov_image() {
+        let vectors = aov.albedo.iter().chain(&aov.normal);
+        bits.extend(vectors.flat_map(|v| v.to_array().map(f32::to_bits)));
+        bits.extend(aov.depth.iter().map(|d| d.to_bits()));
+    }
+    bits
 }
 
 fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
@@ -92,6 +100,7 @@ fn cornell_box_is_bit_identical_across_modes_threads_and_passes() {
         width: 48,
         height: 48,
         spp: 4,
+        aovs: true,
         ..RenderSettings::default()
     };
     assert_all_identical(&prepared, &settings);

@@ -9,6 +9,8 @@ mod farm_protocol;
 mod furnace;
 mod identity;
 mod lights;
+mod outputs;
+mod resume;
 mod shared_scenes;
 mod skips;
 mod stability;

@@ -115,7 +115,8 @@ pub(super) fn render_once(
     let (out, farm) = match workers {
         None => {
             let backend = LocalBackend::new(prepared.bvh.clone());
-            let out = pool.install(|| render::render(prepared, settings, &backend, &|_, _| {}))?;
+            let out =
+                pool.install(|| render::render(prepared, settings, &backend, &render::Silent))?;
             (out, None)
         }
         Some((n, threads)) => {
@@ -130,13 +131,15 @@ pub(super) fn render_once(
                     ..FarmConfig::default()
                 },
                 tls: None,
+                farm_slot: None,
             };
             let (out, farm) = render_on_farm(
                 prepared.clone(),
                 settings.clone(),
                 job,
                 pool,
-                Arc::new(|_, _| {}),
+                Arc::new(render::Silent),
+                None,
             )?;
             (out, Some(farm))
         }

@@ -243,7 +243,7 @@ fn bench_scene(
                 ..settings.clone()
             };
             let t = Instant::now();
-            let out = render::render(&prepared, &s, &backend, &|_, _| {})?;
+            let out = render::render(&prepared, &s, &backend, &render::Silent)?;
             eprintln!(
                 "bench: {name}: {label} in {:.2} s",
                 t.elapsed().as_secs_f64()

@@ -13,7 +13,7 @@ use super::backend::RemoteBackend;
 use super::local::{LocalWorkers, worker_binary};
 use super::service::{self, TlsFiles};
 use super::{Farm, FarmConfig, FarmStats, SceneBlob};
-use crate::render::{self, Mode, Prepared, RenderOutput, RenderSettings};
+use crate::render::{self, Mode, Observer, Prepared, RenderOutput, RenderSettings, Resume};
 
 /// How the farm of one render is set up.
 pub struct FarmJob {
@@ -31,10 +31,9 @@ pub struct FarmJob {
     pub config: FarmConfig,
     /// TLS identity, when the server speaks TLS.
     pub tls: Option<TlsFiles>,
+    /// Filled with the farm once it exists, for whoever shows its workers (the web page).
+    pub farm_slot: Option<Arc<std::sync::OnceLock<Arc<Farm>>>>,
 }
-
-/// Progress callback of a render: (paths done, paths in all).
-pub type Progress = Arc<dyn Fn(u64, u64) + Send + Sync>;
 
 /// Renders `prepared` on the farm `job` describes.
 pub fn render_on_farm(
@@ -42,7 +41,8 @@ pub fn render_on_farm(
     settings: RenderSettings,
     job: FarmJob,
     pool: Arc<rayon::ThreadPool>,
-    progress: Progress,
+    observer: Arc<dyn Observer>,
+    resume: Option<Resume>,
 ) -> Result<(RenderOutput, FarmStats)> {
     if settings.mode == Mode::Classic {
         bail!(
@@ -57,7 +57,7 @@ pub fn render_on_farm(
         .enable_all()
         .build()
         .context("cannot start the farm's runtime")?;
-    let result = rt.block_on(run(prepared, settings, job, pool, progress));
+    let result = rt.block_on(run(prepared, settings, job, pool, observer, resume));
     rt.shutdown_timeout(Duration::from_secs(2));
     result
 }
@@ -76,13 +76,17 @@ async fn run(
     settings: RenderSettings,
     mut job: FarmJob,
     pool: Arc<rayon::ThreadPool>,
-    progress: Progress,
+    observer: Arc<dyn Observer>,
+    resume: Option<Resume>,
 ) -> Result<(RenderOutput, FarmStats)> {
     if job.local_workers.is_some() && job.config.token.is_none() {
         job.config.token = Some(fresh_token());
     }
     let scene = SceneBlob::new(&prepared.scene.positions);
     let farm = Arc::new(Farm::new(job.config.clone(), scene, prepared.bvh.clone()));
+    if let Some(slot) = &job.farm_slot {
+        let _ = slot.set(farm.clone());
+    }
     let addr = job.listen.clone().unwrap_or_else(|| "127.0.0.1:0".into());
     let (listener, local) = service::bind(&addr)
         .await
@@ -118,8 +122,9 @@ async fn run(
             farm.wait_for_workers(min)?;
             tracing::info!("{min} worker(s) ready: rendering");
             let backend = RemoteBackend::new(farm);
-            let out =
-                pool.install(|| render::render(&prepared, &settings, &backend, &*progress))?;
+            let out = pool.install(|| {
+                render::render_from(&prepared, &settings, &backend, &*observer, resume)
+            })?;
             Ok(out)
         })
     };

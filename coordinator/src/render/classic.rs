@@ -82,7 +82,7 @@ fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, chunk: &mut ChunkCounters
             Some(next) => ray = next,
             None => {
                 chunk.work.add(&state.work);
-                return (state.pixel, state.radiance, state.alpha);
+                return PathSample::of(&state);
             }
         }
     }

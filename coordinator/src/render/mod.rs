@@ -10,6 +10,7 @@
 
 pub mod adaptive;
 pub mod classic;
+pub mod observer;
 pub mod path;
 pub mod wavefront;
 
@@ -20,13 +21,14 @@ use glam::Vec3;
 
 use clustrace_common::bvh::Bvh;
 use clustrace_common::camera::{Camera, CameraDesc};
-use clustrace_common::film::Film;
+use clustrace_common::film::{Film, FirstHit};
 use clustrace_common::light::LightSet;
 use clustrace_common::scene::Scene;
 use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
 
 use crate::cluster::{ClusterParams, ClusterPolicy};
 use crate::stats::RenderStats;
+pub use observer::{DepthDone, Observer, PassDone, Silent};
 pub use path::LightSampling;
 use path::ShadingContext;
 
@@ -93,6 +95,8 @@ pub struct RenderSettings {
     pub no_skip: bool,
     /// Adaptive sampling: pixels stop at their target error (`spp` is then the cap).
     pub adaptive: Option<adaptive::Adaptive>,
+    /// Keep each sample's first hit in the film (the AOVs: albedo, normal, depth).
+    pub aovs: bool,
 }
 
 impl Default for RenderSettings {
@@ -115,6 +119,7 @@ impl Default for RenderSettings {
             light_sampling: LightSampling::Mis,
             no_skip: false,
             adaptive: None,
+            aovs: false,
         }
     }
 }
@@ -268,27 +273,94 @@ impl RenderSettings {
     }
 }
 
+/// Where a render stands between passes. With the film it is all a render needs to go on
+/// to the same image (`--checkpoint` saves both, `--resume` continues from them).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Position {
+    /// The pixels of the current round, in camera-ray order; `None`: all pixels in
+    /// [`tile_order`] (every round but the later rounds of adaptive sampling).
+    pub active: Option<Vec<u32>>,
+    /// The round's first sample index.
+    pub sample_base: u32,
+    /// Samples per active pixel in the round.
+    pub count: u32,
+    /// Paths of the round already in the film.
+    pub first: u64,
+    /// Paths of the render already in the film.
+    pub done: u64,
+    /// Passes already in the film.
+    pub passes: u64,
+    /// Rounds already finished (adaptive sampling).
+    pub rounds: u64,
+}
+
+/// A render to continue: the film and position a checkpoint saved.
+pub struct Resume {
+    /// The film so far.
+    pub film: Film,
+    /// Where the render stood.
+    pub position: Position,
+}
+
 /// Renders `prepared` with `settings`; `backend` traces for the wavefront modes (classic
-/// mode traces with the BVH directly, per ray). `progress(done, total)` is called after
-/// each pass with counts of paths.
+/// mode traces with the BVH directly, per ray). `observer` hears of every depth and pass.
 pub fn render(
     prepared: &Prepared,
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
-    progress: &(dyn Fn(u64, u64) + Sync),
+    observer: &dyn Observer,
+) -> Result<RenderOutput, RenderError> {
+    render_from(prepared, settings, backend, observer, None)
+}
+
+/// [`render`], continuing from `resume` when given: the image is the one an uninterrupted
+/// render gives, to the bit. The stats count the work done since the resume.
+pub fn render_from(
+    prepared: &Prepared,
+    settings: &RenderSettings,
+    backend: &dyn TraceBackend,
+    observer: &dyn Observer,
+    resume: Option<Resume>,
 ) -> Result<RenderOutput, RenderError> {
     settings.validate(&prepared.scene)?;
     let tiles = tile_order(settings.width, settings.height);
     let camera = settings.camera(prepared);
     let pixels = u64::from(settings.width) * u64::from(settings.height);
     let total = pixels * u64::from(settings.spp);
-    let mut film = Film::new(settings.width, settings.height);
     let mut stats = RenderStats {
         schema: 1,
         mode: settings.mode.name().into(),
         ..RenderStats::default()
     };
     let start = Instant::now();
+    let (mut film, mut at) = match resume {
+        Some(r) => {
+            check_resume(&r, settings, total)?;
+            (r.film, r.position)
+        }
+        None => {
+            let film = if settings.aovs {
+                Film::with_aovs(settings.width, settings.height)
+            } else {
+                Film::new(settings.width, settings.height)
+            };
+            let count = match settings.adaptive {
+                Some(a) => a.min_spp.clamp(1, settings.spp),
+                None => settings.spp,
+            };
+            let position = Position {
+                active: None,
+                sample_base: 0,
+                count,
+                first: 0,
+                done: 0,
+                passes: 0,
+                rounds: 0,
+            };
+            (film, position)
+        }
+    };
+    stats.totals.resumed_at_paths = at.done;
     if !settings.no_skip && prepared.lights.is_empty() && settings.background == Vec3::ZERO {
         // Nothing emits and nothing comes from outside: every path carries zero radiance.
         // The film stays black, alpha included (coverage is not traced either).
@@ -296,23 +368,17 @@ pub fn render(
             "nothing emits light and the background is black: the image is black, nothing traced"
         );
         stats.totals.dark_scene_paths_skipped = total;
-        progress(total, total);
         stats.finish(start.elapsed().as_secs_f64());
+        observer.finished(&film);
         return Ok(RenderOutput { film, stats });
     }
     // Rounds: all pixels for the first samples, then (adaptive only) the pixels whose error
     // is still above the target, each round doubling their samples up to `spp`.
-    let mut active = tiles.clone();
-    let mut count = match settings.adaptive {
-        Some(a) => a.min_spp.clamp(1, settings.spp),
-        None => settings.spp,
-    };
-    let mut done = 0u64;
-    let mut sample_base = 0u32;
     loop {
+        let active = at.active.as_deref().unwrap_or(&tiles);
         let ctx = ShadingContext {
-            pixel_order: &active,
-            sample_base,
+            pixel_order: active,
+            sample_base: at.sample_base,
             scene: &prepared.scene,
             lights: &prepared.lights,
             camera,
@@ -324,60 +390,114 @@ pub fn render(
             light_sampling: settings.light_sampling,
             no_skip: settings.no_skip,
         };
-        let round = active.len() as u64 * u64::from(count);
-        let mut first = 0u64;
-        while first < round {
-            let n = (round - first).min(settings.max_paths_in_flight as u64);
-            let samples = render_pass(
-                &ctx,
-                settings,
-                prepared,
-                backend,
-                first..first + n,
-                &mut stats,
-            )?;
-            for (pixel, radiance, alpha) in samples {
-                if radiance.is_finite() {
-                    film.add(pixel, radiance, alpha);
+        let round = active.len() as u64 * u64::from(at.count);
+        while at.first < round {
+            let n = (round - at.first).min(settings.max_paths_in_flight as u64);
+            let range = at.first..at.first + n;
+            let pass = Pass {
+                index: at.passes,
+                observer,
+            };
+            let samples = render_pass(&ctx, settings, prepared, backend, range, pass, &mut stats)?;
+            for s in samples {
+                if s.radiance.is_finite() {
+                    film.add(s.pixel, s.radiance, s.alpha);
                 } else {
                     stats.totals.nonfinite_samples += 1;
-                    film.add(pixel, Vec3::ZERO, alpha);
+                    film.add(s.pixel, Vec3::ZERO, s.alpha);
                 }
+                film.add_first_hit(s.pixel, &s.first);
             }
             stats.totals.passes += 1;
             stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(n);
-            first += n;
-            done += n;
-            progress(done, total);
+            at.first += n;
+            at.done += n;
+            at.passes += 1;
+            let rays = stats
+                .depths
+                .iter()
+                .map(|d| d.closest.rays + d.shadow.rays)
+                .sum();
+            let report = PassDone {
+                pass: at.passes - 1,
+                done: at.done,
+                total,
+                resumed_at: stats.totals.resumed_at_paths,
+                rays,
+                elapsed_s: start.elapsed().as_secs_f64(),
+                stats: &stats,
+            };
+            observer.pass_done(&report, &film, &at);
         }
         let Some(adaptive) = settings.adaptive else {
             break;
         };
+        at.rounds += 1;
         let a = stats.totals.adaptive.get_or_insert_default();
-        a.rounds += 1;
-        a.samples = done;
-        sample_base += count;
-        if sample_base >= settings.spp {
+        a.rounds = at.rounds;
+        a.samples = at.done;
+        let next_base = at.sample_base + at.count;
+        if next_base >= settings.spp {
             break;
         }
-        active = adaptive::unconverged(&film, &active, &adaptive);
-        if active.is_empty() {
+        let next = adaptive::unconverged(&film, active, &adaptive);
+        if next.is_empty() {
             break;
         }
-        count = sample_base.min(settings.spp - sample_base);
+        at = Position {
+            active: Some(next),
+            sample_base: next_base,
+            count: next_base.min(settings.spp - next_base),
+            first: 0,
+            ..at
+        };
     }
     if let Some(a) = &mut stats.totals.adaptive {
-        a.samples_saved = total - done;
+        a.samples_saved = total - at.done;
         a.pixels_stopped_early = (0..pixels as u32)
             .filter(|&p| film.samples(p) < settings.spp)
             .count() as u64;
     }
-    if done < total {
-        // Adaptive sampling stopped early: the render is complete all the same.
-        progress(total, total);
-    }
     stats.finish(start.elapsed().as_secs_f64());
+    observer.finished(&film);
     Ok(RenderOutput { film, stats })
+}
+
+/// Refuses to continue from a checkpoint that does not fit `settings`.
+fn check_resume(r: &Resume, settings: &RenderSettings, total: u64) -> Result<(), SettingsError> {
+    let bad = |m: String| Err(SettingsError::Invalid(m));
+    if (r.film.width, r.film.height) != (settings.width, settings.height) {
+        return bad(format!(
+            "the checkpoint's film is {}x{}, the render {}x{}",
+            r.film.width, r.film.height, settings.width, settings.height
+        ));
+    }
+    if r.film.has_aovs() != settings.aovs {
+        return bad("the checkpoint was saved with other --aov settings".into());
+    }
+    let p = &r.position;
+    let pixels = u64::from(settings.width) * u64::from(settings.height);
+    let in_range = p.done <= total
+        && p.sample_base
+            .checked_add(p.count)
+            .is_some_and(|s| s <= settings.spp)
+        && p.active
+            .as_ref()
+            .is_none_or(|a| a.iter().all(|&x| u64::from(x) < pixels))
+        && p.first <= p.active.as_ref().map_or(pixels, |a| a.len() as u64) * u64::from(p.count);
+    if !in_range {
+        return bad("the checkpoint's position does not fit this render's settings".into());
+    }
+    Ok(())
+}
+
+/// The pass being rendered, for reports.
+#[derive(Clone, Copy)]
+pub struct Pass<'a> {
+    /// Its index over the whole render.
+    pub index: u64,
+    /// Who hears of its depths.
+    pub observer: &'a dyn Observer,
 }
 
 /// One pass of the paths numbered `range` in the loop of `settings.mode`.
@@ -387,6 +507,7 @@ fn render_pass(
     prepared: &Prepared,
     backend: &dyn TraceBackend,
     range: std::ops::Range<u64>,
+    pass: Pass,
     stats: &mut RenderStats,
 ) -> Result<Vec<PathSample>, TraceError> {
     Ok(match settings.mode {
@@ -400,13 +521,36 @@ fn render_pass(
                 bvh_bytes: prepared.bvh.memory_bytes(),
             },
             range,
+            pass,
             stats,
         )?,
     })
 }
 
-/// A finished path: its pixel, its radiance and its alpha (1 if the camera ray hit).
-pub type PathSample = (u32, Vec3, f32);
+/// A finished path: its pixel, radiance, alpha (1 if the camera ray hit) and first hit.
+#[derive(Clone, Copy, Debug)]
+pub struct PathSample {
+    /// The pixel.
+    pub pixel: u32,
+    /// The radiance it carries.
+    pub radiance: Vec3,
+    /// 1 if its camera ray hit geometry, else 0.
+    pub alpha: f32,
+    /// What its camera ray hit (the AOVs).
+    pub first: FirstHit,
+}
+
+impl PathSample {
+    /// The sample a finished path state makes.
+    pub fn of(state: &path::PathState) -> PathSample {
+        PathSample {
+            pixel: state.pixel,
+            radiance: state.radiance,
+            alpha: state.alpha,
+            first: state.first,
+        }
+    }
+}
 
 /// Pixels in the order camera rays are generated: 8×8 tiles row by row, pixels inside a
 /// tile row by row, so consecutive camera rays are neighbours (coherent at depth 0). Only the

@@ -12,6 +12,7 @@ use glam::Vec3;
 
 use clustrace_common::bsdf::Bsdf;
 use clustrace_common::camera::Camera;
+use clustrace_common::film::FirstHit;
 use clustrace_common::light::LightSet;
 use clustrace_common::ray::{Hit, Ray, spawn_ray};
 use clustrace_common::rng::{PathKey, dim};
@@ -87,6 +88,8 @@ pub struct PathState {
     pub bsdf_pdf: f32,
     /// What its shading did and skipped so far.
     pub work: ShadeWork,
+    /// What its camera ray hit (the AOVs; zero if it missed).
+    pub first: FirstHit,
 }
 
 /// What shading a hit asks for next.
@@ -156,6 +159,7 @@ impl ShadingContext<'_> {
             depth: 0,
             bsdf_pdf: 0.0,
             work: ShadeWork::default(),
+            first: FirstHit::default(),
         };
         (state, self.camera.ray(x, y))
     }
@@ -167,13 +171,18 @@ impl ShadingContext<'_> {
             state.radiance += state.throughput * self.background;
             return ShadeResult::default();
         }
-        if depth == 0 {
-            state.alpha = 1.0;
-        }
         let hp = self.scene.hit_point(hit.prim, hit.u, hit.v);
         let wo_world = -ray.dir;
         // Emission, weighted against light sampling unless seen from the camera.
         let front = wo_world.dot(hp.ng) > 0.0;
+        if depth == 0 {
+            state.alpha = 1.0;
+            state.first = FirstHit {
+                albedo: hp.surface.base_color,
+                normal: if front { hp.ns } else { -hp.ns },
+                depth: hit.t * ray.dir.length(),
+            };
+        }
         if hp.surface.emission != Vec3::ZERO && (front || hp.double_sided) {
             let weight = match self.light_sampling {
                 _ if depth == 0 => 1.0,

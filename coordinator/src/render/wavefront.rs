@@ -24,7 +24,7 @@ use clustrace_common::ray::{Hit, Ray};
 use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
 
 use super::path::{PathState, ShadingContext};
-use super::{Mode, PathSample, RenderSettings};
+use super::{DepthDone, Mode, Pass, PathSample, RenderSettings};
 use crate::cluster::{self, Clustering};
 use crate::stats::{RayStats, RenderStats};
 
@@ -113,6 +113,7 @@ pub fn render_pass(
     backend: &dyn TraceBackend,
     facts: SceneFacts,
     range: Range<u64>,
+    pass: Pass,
     stats: &mut RenderStats,
 ) -> Result<Vec<PathSample>, TraceError> {
     let sc = StageContext {
@@ -216,6 +217,14 @@ pub fn render_pass(
         }
 
         // end: the paths that continue form the next depth
+        pass.observer.depth_done(&DepthDone {
+            pass: pass.index,
+            depth,
+            rays: active.len() as u64,
+            shadow_rays: shadow_ids.len() as u64,
+            paths: n as u64,
+            max_depth: settings.max_depth,
+        });
         active.retain(|&id| alive[id as usize]);
         depth += 1;
     }
@@ -234,8 +243,5 @@ pub fn render_pass(
     }
     let per_path = pass_bytes as f64 / n.max(1) as f64;
     stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
-    Ok(states
-        .iter()
-        .map(|s| (s.pixel, s.radiance, s.alpha))
-        .collect())
+    Ok(states.iter().map(PathSample::of).collect())
 }
