@@ -428,8 +428,12 @@ pub fn read_exr_channels(path: &Path) -> Result<(u32, u32, Channels)> {
     Ok((size.width() as u32, size.height() as u32, channels))
 }
 
-/// Writes `pixels` as an 8-bit sRGB PNG preview (clamped, alpha dropped), atomically.
-pub fn write_png(path: &Path, width: u32, height: u32, pixels: &[[f32; 4]]) -> Result<()> {
+/// `pixels` as the bytes of an 8-bit sRGB PNG (clamped, alpha dropped).
+pub fn encode_png(
+    width: u32,
+    height: u32,
+    pixels: &[[f32; 4]],
+) -> std::result::Result<Vec<u8>, String> {
     let bytes: Vec<u8> = pixels
         .iter()
         .flat_map(|p| [p[0], p[1], p[2]])
@@ -442,18 +446,30 @@ pub fn write_png(path: &Path, width: u32, height: u32, pixels: &[[f32; 4]]) -> R
                 + 0.5) as u8
         })
         .collect();
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::write_buffer_with_format(
+        &mut out,
+        &bytes,
+        width,
+        height,
+        image::ColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(out.into_inner())
+}
+
+/// Writes `pixels` as an 8-bit sRGB PNG preview (clamped, alpha dropped), atomically.
+pub fn write_png(path: &Path, width: u32, height: u32, pixels: &[[f32; 4]]) -> Result<()> {
+    let encode_error = |message: String| Error::Encode {
+        path: path.to_path_buf(),
+        message,
+    };
+    let bytes = encode_png(width, height, pixels).map_err(encode_error)?;
     write_atomically(path, |tmp| {
-        image::save_buffer_with_format(
-            tmp,
-            &bytes,
-            width,
-            height,
-            image::ColorType::Rgb8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| Error::Encode {
+        std::fs::write(tmp, &bytes).map_err(|source| Error::Io {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         })
     })
 }

@@ -156,6 +156,12 @@ pub struct RenderArgs {
     #[arg(long, value_name = "DIR", conflicts_with = "checkpoint")]
     #[serde(default)]
     pub resume: Option<PathBuf>,
+    /// Serve a web page of the render on ADDR (e.g. 127.0.0.1:8080; port 0 picks one,
+    /// printed on stderr): the image so far, progress, the workers and the cluster sizes per
+    /// depth, with Prometheus metrics at /metrics.
+    #[arg(long, value_name = "ADDR")]
+    #[serde(default)]
+    pub http: Option<String>,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -564,7 +570,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
         film::check_writable(path)
             .with_context(|| format!("cannot write output {}", path.display()))?;
     }
-    let farm_job = args.farm.enabled().then(|| args.farm.job()).transpose()?;
+    let mut farm_job = args.farm.enabled().then(|| args.farm.job()).transpose()?;
     let pool = thread_pool(args.threads)?;
     let start = Instant::now();
     let loaded = gltf_load::load(&args.scene)?;
@@ -636,6 +642,28 @@ fn render_command(args: &RenderArgs) -> Result<()> {
             dir,
             fp.clone(),
         )?));
+    }
+    if let Some(addr) = &args.http {
+        let slot = Arc::new(std::sync::OnceLock::new());
+        let live = crate::http::Live::new(
+            crate::http::JobInfo {
+                scene: args.scene.display().to_string(),
+                width: settings.width,
+                height: settings.height,
+                spp: settings.spp,
+                mode: settings.mode.name().into(),
+                total: u64::from(settings.width)
+                    * u64::from(settings.height)
+                    * u64::from(settings.spp),
+            },
+            slot.clone(),
+        );
+        let local = crate::http::serve(addr, live.clone())?;
+        eprintln!("clustrace: web page on http://{local}/");
+        if let Some(job) = &mut farm_job {
+            job.farm_slot = Some(slot);
+        }
+        observers.push(live);
     }
     let observer = Arc::new(render::observer::Fanout(observers));
     let prepared = Arc::new(prepared);

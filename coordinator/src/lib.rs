@@ -1,5 +1,5 @@
 //! The clustrace coordinator: the render loops (classic, wavefront, clustered), clustering,
-//! the trace backends, statistics, the render's outputs (images, progress, checkpoints), the
+//! the trace backends, statistics, the render's outputs (images, progress, checkpoints, the web page), the
 //! benchmark and the command line of the `clustrace` binary.
 
 pub mod backend;
@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod cluster;
 pub mod farm;
+pub mod http;
 pub mod output;
 pub mod progress;
 pub mod render;

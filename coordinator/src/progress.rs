@@ -28,7 +28,7 @@ pub struct Progress {
     total: u64,
     paths_per_pass: u64,
     bars: Option<(MultiProgress, ProgressBar, ProgressBar)>,
-    /// The current pass's start and rays so far.
+    /// When the current pass started (the previous one ended) and its rays so far.
     state: Mutex<State>,
 }
 
@@ -49,6 +49,7 @@ impl Progress {
             all.set_style(style(
                 "{elapsed_precise} [{bar:40}] {percent:>3}% of {human_len} paths, {msg}, eta {eta}",
             ));
+            all.set_message("starting");
             all.enable_steady_tick(Duration::from_millis(500));
             let depth = multi.add(ProgressBar::new(u64::from(max_depth) + 1));
             depth.set_style(style("           [{bar:40}] {msg}"));
@@ -90,10 +91,6 @@ impl Observer for Progress {
             return;
         };
         let mut st = self.state();
-        if d.depth == 0 {
-            st.pass_start = Instant::now();
-            st.pass_rays = 0;
-        }
         st.pass_rays += d.rays + d.shadow_rays;
         let rate = st.pass_rays as f64 / st.pass_start.elapsed().as_secs_f64().max(1e-9);
         bar.set_position(u64::from(d.depth) + 1);
@@ -109,6 +106,12 @@ impl Observer for Progress {
     }
 
     fn pass_done(&self, p: &PassDone, _film: &Film, _position: &Position) {
+        {
+            // The next pass's depths are timed from here.
+            let mut st = self.state();
+            st.pass_start = Instant::now();
+            st.pass_rays = 0;
+        }
         let rate = p.rays as f64 / p.elapsed_s.max(1e-9);
         let fresh = p.done.saturating_sub(p.resumed_at).max(1);
         let eta = p.elapsed_s * p.total.saturating_sub(p.done) as f64 / fresh as f64;

@@ -14,3 +14,4 @@ mod resume;
 mod shared_scenes;
 mod skips;
 mod stability;
+mod web_page;

@@ -340,3 +340,55 @@ fn without_a_terminal_progress_is_one_line_per_pass_and_quiet_prints_nothing() {
     assert_eq!(stderr(&out), "", "--quiet prints nothing");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn on_a_terminal_progress_is_bars_for_the_render_and_the_pass_depths() {
+    // `script` (util-linux) runs the render on a pseudo-terminal.
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!("skipped: no `script` to give the render a terminal");
+        return;
+    }
+    let dir = temp_dir("progress-tty");
+    let command = format!(
+        "{} render {} -o {} --width 24 --height 16 --spp 8 --paths-in-flight 384 --threads 2",
+        binary("clustrace").display(),
+        repo_root().join("scenes/cornell-box.gltf").display(),
+        dir.join("t.exr").display()
+    );
+    let out = Command::new("script")
+        .args(["-q", "-e", "-c", &command, "/dev/null"])
+        .output()
+        .expect("run script");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // What a person sees, without the terminal's escape sequences.
+    let raw = String::from_utf8_lossy(&out.stdout);
+    let mut text = String::new();
+    let mut chars = raw.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for e in chars.by_ref() {
+                if e.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            text.push(c);
+        }
+    }
+    assert!(text.contains("of 3,072 paths"), "the render's bar: {text}");
+    assert!(text.contains("M rays/s, eta "), "{text}");
+    assert!(
+        text.contains("pass 1 depth 0/7: 384 rays + "),
+        "the depth bar: {text}"
+    );
+    assert!(
+        !text.contains("clustrace: pass "),
+        "no log lines on a terminal"
+    );
+    assert!(dir.join("t.exr").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
