@@ -7,7 +7,8 @@
 //!
 //! Every accessor is checked against its buffer before it is read, every index against the
 //! vertex count and every position for finiteness: a bad file gives an [`Error`] naming the
-//! file and the element, never a panic.
+//! file and the element, never a panic. What a file may make the loader read (URIs) and
+//! allocate (sizes, counts) is checked first, by [`crate::gltf_guard`].
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
@@ -17,6 +18,7 @@ use gltf::mesh::Mode;
 
 use crate::camera::CameraDesc;
 use crate::error::{Error, Result};
+use crate::gltf_guard::{self, LoadLimits};
 use crate::material::{Material, decode_srgb};
 use crate::scene::{PunctualLight, Scene};
 use crate::texture::{Texture, TextureRef, Wrap};
@@ -41,10 +43,21 @@ struct Loader<'a> {
     texture_map: HashMap<(usize, bool), u32>,
     /// glTF material index (None = default) → index into `scene.materials`.
     material_map: HashMap<Option<usize>, u32>,
+    limits: LoadLimits,
 }
 
-/// Loads the glTF or GLB file at `path`.
+/// Deepest node hierarchy read: deeper is refused (the recursion would exhaust the stack,
+/// and a cycle would never end).
+pub const MAX_NODE_DEPTH: u32 = 256;
+
+/// Loads the glTF or GLB file at `path` within the default [`LoadLimits`].
 pub fn load(path: &Path) -> Result<Loaded> {
+    load_with(path, &LoadLimits::default())
+}
+
+/// Loads the glTF or GLB file at `path` within `limits`.
+pub fn load_with(path: &Path, limits: &LoadLimits) -> Result<Loaded> {
+    gltf_guard::check_file_size(path, limits)?;
     let bytes = std::fs::read(path).map_err(|source| Error::Io {
         path: path.to_path_buf(),
         source,
@@ -65,8 +78,10 @@ pub fn load(path: &Path) -> Result<Loaded> {
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
+    gltf_guard::check_buffers(path, base, &gltf.document, limits)?;
     let buffers = gltf::import_buffers(&gltf.document, Some(base), gltf.blob.clone())
         .map_err(|e| buffer_error(path, base, &gltf.document, e))?;
+    gltf_guard::check_images(path, base, &gltf.document, &buffers, limits)?;
     let images = gltf::import_images(&gltf.document, Some(base), &buffers).map_err(gltf_err)?;
     let mut loader = Loader {
         path,
@@ -76,6 +91,7 @@ pub fn load(path: &Path) -> Result<Loaded> {
         warnings: BTreeSet::new(),
         texture_map: HashMap::new(),
         material_map: HashMap::new(),
+        limits: *limits,
     };
     let document = &gltf.document;
     for ext in document.extensions_required() {
@@ -95,7 +111,7 @@ pub fn load(path: &Path) -> Result<Loaded> {
         return Ok(loader.finish());
     };
     for node in gscene.nodes() {
-        loader.visit(&node, Mat4::IDENTITY)?;
+        loader.visit(&node, Mat4::IDENTITY, 0)?;
     }
     Ok(loader.finish())
 }
@@ -233,7 +249,13 @@ impl Loader<'_> {
         }
     }
 
-    fn visit(&mut self, node: &gltf::Node, parent: Mat4) -> Result<()> {
+    fn visit(&mut self, node: &gltf::Node, parent: Mat4, depth: u32) -> Result<()> {
+        if depth >= MAX_NODE_DEPTH {
+            return Err(self.invalid(format!(
+                "node {}: the node hierarchy is deeper than {MAX_NODE_DEPTH} (or a cycle)",
+                node.index()
+            )));
+        }
         let local = Mat4::from_cols_array_2d(&node.transform().matrix());
         let world = parent * local;
         if !world.is_finite() {
@@ -269,7 +291,7 @@ impl Loader<'_> {
             self.add_light(&light, world);
         }
         for child in node.children() {
-            self.visit(&child, world)?;
+            self.visit(&child, world, depth + 1)?;
         }
         Ok(())
     }
@@ -470,6 +492,30 @@ impl Loader<'_> {
                         indices.index()
                     )));
                 }
+            }
+            // The triangle budget, from the counts, before any vertex is read.
+            let corners = primitive.indices().map_or_else(
+                || {
+                    primitive
+                        .get(&gltf::Semantic::Positions)
+                        .map_or(0, |a| a.count())
+                },
+                |i| i.count(),
+            ) as u64;
+            let triangles = match mode {
+                Mode::Triangles => corners / 3,
+                _ => corners.saturating_sub(2),
+            };
+            let vertices = primitive.attributes().map(|(_, a)| a.count() as u64).max();
+            let total = self.scene.positions.len() as u64 + triangles;
+            if total > self.limits.max_triangles
+                || vertices.unwrap_or(0) > 3 * self.limits.max_triangles
+            {
+                return Err(self.invalid(format!(
+                    "{label}: {triangles} triangles ({} vertices) would bring the scene to {total}, over the limit of {} (--max-triangles)",
+                    vertices.unwrap_or(0),
+                    self.limits.max_triangles
+                )));
             }
             let attribute = |sem: &gltf::Semantic| {
                 primitive

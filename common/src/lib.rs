@@ -11,6 +11,7 @@ pub mod camera;
 pub mod error;
 pub mod features;
 pub mod film;
+pub mod gltf_guard;
 pub mod gltf_load;
 pub mod intersect;
 pub mod light;

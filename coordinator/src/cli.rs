@@ -12,6 +12,7 @@ use clap::{Parser, Subcommand};
 use glam::Vec3;
 
 use clustrace_common::film::{self, Aov};
+use clustrace_common::gltf_guard::LoadLimits;
 use clustrace_common::gltf_load;
 use clustrace_common::trace::Traversal;
 
@@ -162,6 +163,19 @@ pub struct RenderArgs {
     #[arg(long, value_name = "ADDR")]
     #[serde(default)]
     pub http: Option<String>,
+    /// Refuse scenes of more triangles than this (all instances counted), before reading
+    /// their vertices.
+    #[arg(long, default_value_t = LoadLimits::default().max_triangles)]
+    #[serde(default)]
+    pub max_triangles: u64,
+    /// Refuse textures wider or taller than this, from their headers, before decoding them.
+    #[arg(long, default_value_t = LoadLimits::default().max_texture_side)]
+    #[serde(default)]
+    pub max_texture_size: u32,
+    /// Refuse scene files and buffers larger than this many bytes (declared or on disk).
+    #[arg(long, default_value_t = LoadLimits::default().max_buffer_bytes)]
+    #[serde(default)]
+    pub max_buffer_bytes: u64,
     /// Log the scene's contents and the render's progress.
     #[arg(short, long)]
     pub verbose: bool,
@@ -421,10 +435,23 @@ pub fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// `e` with its causes, each once: a cause whose text its effect already ends with (an I/O
+/// error that names its OS error) is not repeated.
+pub fn error_text(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text = format!("{text}: {cause}");
+        }
+    }
+    text
 }
 
 /// `args` with the options of `render --config FILE` inserted after `render`, before the
@@ -573,7 +600,14 @@ fn render_command(args: &RenderArgs) -> Result<()> {
     let mut farm_job = args.farm.enabled().then(|| args.farm.job()).transpose()?;
     let pool = thread_pool(args.threads)?;
     let start = Instant::now();
-    let loaded = gltf_load::load(&args.scene)?;
+    let limits = LoadLimits {
+        max_file_bytes: args.max_buffer_bytes,
+        max_buffer_bytes: args.max_buffer_bytes,
+        max_triangles: args.max_triangles,
+        max_texture_side: args.max_texture_size,
+        ..LoadLimits::default()
+    };
+    let loaded = gltf_load::load_with(&args.scene, &limits)?;
     let load_s = start.elapsed().as_secs_f64();
     let prepared = Prepared::new(loaded.scene);
     tracing::info!(

@@ -8,7 +8,7 @@ use base64::Engine;
 use clustrace_tests::{binary, repo_root};
 
 /// Runs `clustrace render SCENE -o OUTPUT` at 8×8 pixels with `extra` arguments.
-fn render(scene: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
+pub(crate) fn render(scene: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
     Command::new(binary("clustrace"))
         .arg("render")
         .arg(scene)
@@ -20,12 +20,12 @@ fn render(scene: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
         .expect("run clustrace")
 }
 
-struct Case {
-    dir: PathBuf,
+pub(crate) struct Case {
+    pub(crate) dir: PathBuf,
 }
 
 impl Case {
-    fn new(name: &str) -> Case {
+    pub(crate) fn new(name: &str) -> Case {
         let dir = std::env::temp_dir().join(format!("clustrace-bad-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("temp dir");
@@ -33,8 +33,19 @@ impl Case {
     }
 
     /// Renders `scene` to `output`; asserts failure, the words of the message, no output.
-    fn assert_refused(&self, scene: &Path, output: &Path, expected: &[&str]) {
-        let out = render(scene, output, &["--spp", "1"]);
+    pub(crate) fn assert_refused(&self, scene: &Path, output: &Path, expected: &[&str]) {
+        self.assert_refused_with(scene, output, &[], expected);
+    }
+
+    /// [`Case::assert_refused`] with `extra` options.
+    pub(crate) fn assert_refused_with(
+        &self,
+        scene: &Path,
+        output: &Path,
+        extra: &[&str],
+        expected: &[&str],
+    ) {
+        let out = render(scene, output, &[&["--spp", "1"][..], extra].concat());
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(
             !out.status.success(),
@@ -55,7 +66,7 @@ impl Case {
     }
 
     /// The bundled scene as JSON with its buffer decoded.
-    fn cornell() -> (serde_json::Value, Vec<u8>) {
+    pub(crate) fn cornell() -> (serde_json::Value, Vec<u8>) {
         let text = std::fs::read_to_string(repo_root().join("scenes/cornell-box.gltf"))
             .expect("bundled scene");
         let json: serde_json::Value = serde_json::from_str(&text).expect("json");
@@ -66,7 +77,12 @@ impl Case {
         (json, data)
     }
 
-    fn write_embedded(&self, name: &str, mut json: serde_json::Value, data: &[u8]) -> PathBuf {
+    pub(crate) fn write_embedded(
+        &self,
+        name: &str,
+        mut json: serde_json::Value,
+        data: &[u8],
+    ) -> PathBuf {
         let uri = format!(
             "data:application/octet-stream;base64,{}",
             base64::engine::general_purpose::STANDARD.encode(data)
@@ -218,4 +234,9 @@ fn float_indices() {
     json["accessors"][2]["componentType"] = serde_json::json!(5126);
     let scene = c.write_embedded("float-indices.gltf", json, &data);
     c.assert_refused(&scene, &c.dir.join("out.exr"), &["float-indices.gltf"]);
+}
+
+/// The bundled scene's path.
+pub(crate) fn repo_root_scene() -> PathBuf {
+    repo_root().join("scenes/cornell-box.gltf")
 }

@@ -7,6 +7,7 @@ mod deploy;
 mod farm;
 mod farm_protocol;
 mod furnace;
+mod hostile_scenes;
 mod identity;
 mod lights;
 mod outputs;
