@@ -236,6 +236,9 @@ pub struct FarmArgs {
     /// Farm: most rays in one task.
     #[arg(long, default_value_t = 1 << 16)]
     pub max_task_rays: usize,
+    /// Farm: most workers connected at once; more are refused.
+    #[arg(long, default_value_t = FarmConfig::default().max_workers)]
+    pub max_workers: usize,
     /// Farm: pull (workers with free credits take the next task: balances unequal workers)
     /// or static (equal shares of each batch per worker: the baseline of the experiments).
     #[arg(long, value_enum, default_value_t = Schedule::Pull)]
@@ -295,6 +298,7 @@ impl FarmArgs {
                 max_message_bytes: self.max_message_bytes,
                 max_task_rays: self.max_task_rays.max(1),
                 schedule: self.schedule,
+                max_workers: self.max_workers.max(1),
                 ..FarmConfig::default()
             },
             tls,

@@ -20,16 +20,16 @@ use clustrace_proto as pb;
 use pb::coordinator_message::Msg as In;
 use pb::worker_message::Msg as Out;
 
-const TOKEN: &str = "protocol-test-token";
+pub(crate) const TOKEN: &str = "protocol-test-token";
 
-struct Server {
-    rt: tokio::runtime::Runtime,
-    farm: Arc<Farm>,
-    url: String,
+pub(crate) struct Server {
+    pub(crate) rt: tokio::runtime::Runtime,
+    pub(crate) farm: Arc<Farm>,
+    pub(crate) url: String,
     bvh: Arc<Bvh>,
 }
 
-fn server(cfg: FarmConfig) -> Server {
+pub(crate) fn server(cfg: FarmConfig) -> Server {
     let scene = cornell_box().to_scene();
     let bvh = Arc::new(Bvh::build(&scene.positions));
     let farm = Arc::new(Farm::new(
@@ -60,14 +60,14 @@ fn server(cfg: FarmConfig) -> Server {
     }
 }
 
-type Client = pb::farm_client::FarmClient<
+pub(crate) type Client = pb::farm_client::FarmClient<
     tonic::service::interceptor::InterceptedService<
         Channel,
         clustrace_worker::client::TokenInterceptor,
     >,
 >;
 
-async fn client(url: &str, token: Option<&str>, max_message: usize) -> Client {
+pub(crate) async fn client(url: &str, token: Option<&str>, max_message: usize) -> Client {
     let channel = Channel::from_shared(url.to_string())
         .expect("url")
         .connect()
@@ -79,11 +79,11 @@ async fn client(url: &str, token: Option<&str>, max_message: usize) -> Client {
         .max_decoding_message_size(max_message)
 }
 
-fn msg(m: Out) -> pb::WorkerMessage {
+pub(crate) fn msg(m: Out) -> pb::WorkerMessage {
     pb::WorkerMessage { msg: Some(m) }
 }
 
-fn hello(version: u32, name: &str) -> pb::WorkerMessage {
+pub(crate) fn hello(version: u32, name: &str) -> pb::WorkerMessage {
     msg(Out::Hello(pb::Hello {
         protocol_version: version,
         worker_version: "test".into(),
@@ -94,7 +94,7 @@ fn hello(version: u32, name: &str) -> pb::WorkerMessage {
 }
 
 /// Opens a work stream whose first message is `first`.
-async fn open(
+pub(crate) async fn open(
     c: &mut Client,
     first: pb::WorkerMessage,
 ) -> Result<

@@ -5,6 +5,7 @@ mod bundled_scene;
 mod convergence;
 mod deploy;
 mod farm;
+mod farm_abuse;
 mod farm_protocol;
 mod furnace;
 mod hostile_scenes;

@@ -51,6 +51,29 @@ pub struct FarmConfig {
     pub spot_checks: usize,
     /// How tasks are given to workers.
     pub schedule: Schedule,
+    /// Most workers connected at once; more are refused (`resource exhausted`).
+    pub max_workers: usize,
+    /// A work stream that sends no hello within this time is closed.
+    pub hello_timeout: Duration,
+    /// A connection that sends no byte within this time is closed (before any HTTP/2 or TLS
+    /// handshake: a client that connects and stalls holds a socket for this long at most).
+    pub handshake_timeout: Duration,
+    /// Most concurrent HTTP/2 streams on one connection (a worker needs two).
+    pub max_streams_per_connection: u32,
+    /// Calls with a wrong or missing token one address may make per `auth_window`; beyond,
+    /// every call from it is refused until the window ends.
+    pub max_failed_auth: u32,
+    /// The window of `max_failed_auth`.
+    pub auth_window: Duration,
+}
+
+/// Why a worker was not registered.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    /// Its name is blocklisted for this job.
+    Blocklisted,
+    /// `max_workers` workers are connected.
+    Full(usize),
 }
 
 /// How tasks are given to workers.
@@ -79,6 +102,12 @@ impl Default for FarmConfig {
             max_failures: 3,
             spot_checks: 2,
             schedule: Schedule::Pull,
+            max_workers: 256,
+            hello_timeout: Duration::from_secs(10),
+            handshake_timeout: Duration::from_secs(10),
+            max_streams_per_connection: 8,
+            max_failed_auth: 20,
+            auth_window: Duration::from_secs(60),
         }
     }
 }
@@ -371,10 +400,18 @@ impl Farm {
         hello: &pb::Hello,
         peer: String,
         tx: UnboundedSender<Result<pb::CoordinatorMessage, tonic::Status>>,
-    ) -> Option<u32> {
+    ) -> Result<u32, Refusal> {
         let mut st = self.lock();
         if st.blocklisted_names.contains(&hello.name) {
-            return None;
+            return Err(Refusal::Blocklisted);
+        }
+        if st.workers.len() >= self.cfg.max_workers {
+            tracing::warn!(
+                "refused worker {} at {peer}: {} workers connected, the most --max-workers allows",
+                hello.name,
+                st.workers.len()
+            );
+            return Err(Refusal::Full(self.cfg.max_workers));
         }
         let id = st.next_worker;
         st.next_worker += 1;
@@ -404,7 +441,7 @@ impl Farm {
                 stats,
             },
         );
-        Some(id)
+        Ok(id)
     }
 
     /// Scene bytes were streamed to a worker.

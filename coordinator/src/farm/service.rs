@@ -1,10 +1,13 @@
 //! The coordinator's gRPC server: the `Work` stream of each worker, `FetchScene`, the token
-//! check on every call, message size limits, and the lease clock.
+//! check on every call (failures logged with the peer and rate-limited per address), message
+//! size limits, bounds on streams per connection and on connected workers, timeouts for
+//! connections that stall before their first byte or their hello, and the lease clock.
 
-use std::net::SocketAddr;
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
 use std::pin::Pin;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
@@ -17,26 +20,55 @@ use clustrace_proto as pb;
 use pb::farm_server::{Farm as FarmRpc, FarmServer};
 use pb::worker_message::Msg as In;
 
-use super::{Farm, hex};
+use super::{Farm, Refusal, hex};
+use deadline::FirstByteDeadline;
 
-/// Seconds a new stream may take to say hello before it is closed (a connection that says
-/// nothing holds no lease and gets no work, but must not hold a slot forever).
-const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
+/// Addresses whose failed calls are remembered at most; beyond, the oldest windows go.
+const MAX_TRACKED_PEERS: usize = 4096;
 
-/// Checks the shared token of every call (`authorization: Bearer <token>`).
+/// Checks the shared token of every call (`authorization: Bearer <token>`). An address
+/// with `max_failed` failures in the current window is refused outright until it ends,
+/// whatever token it sends, so a token cannot be guessed at network speed.
 #[derive(Clone)]
 pub struct Auth {
     token: Option<Arc<str>>,
     refused: Arc<AtomicU64>,
+    max_failed: u32,
+    window: Duration,
+    /// Per address: the window's start and its failures.
+    failures: Arc<Mutex<HashMap<IpAddr, (Instant, u32)>>>,
 }
 
 impl Auth {
-    /// A check against `token` (`None`: every call passes).
-    pub fn new(token: Option<&str>) -> Auth {
+    /// A check against `token` (`None`: every call passes), locking an address out after
+    /// `max_failed` failures within `window`.
+    pub fn new(token: Option<&str>, max_failed: u32, window: Duration) -> Auth {
         Auth {
             token: token.map(Arc::from),
             refused: Arc::new(AtomicU64::new(0)),
+            max_failed,
+            window,
+            failures: Arc::new(Mutex::new(HashMap::new())),
         }
+    }
+
+    /// The failures of `ip` in its current window, after counting one more if `failed`.
+    fn count(&self, ip: IpAddr, failed: bool, now: Instant) -> u32 {
+        let mut map = self.failures.lock().unwrap_or_else(|e| e.into_inner());
+        if map.len() >= MAX_TRACKED_PEERS && !map.contains_key(&ip) {
+            map.retain(|_, (start, _)| now.duration_since(*start) < self.window);
+            if map.len() >= MAX_TRACKED_PEERS {
+                return 0; // flooded from everywhere: keep checking tokens, forget no one
+            }
+        }
+        let entry = map.entry(ip).or_insert((now, 0));
+        if now.duration_since(entry.0) >= self.window {
+            *entry = (now, 0);
+        }
+        if failed {
+            entry.1 += 1;
+        }
+        entry.1
     }
 }
 
@@ -50,6 +82,16 @@ impl tonic::service::Interceptor for Auth {
         let Some(token) = &self.token else {
             return Ok(req);
         };
+        let ip = req.remote_addr().map(|a| a.ip());
+        let now = Instant::now();
+        if let Some(ip) = ip
+            && self.count(ip, false, now) >= self.max_failed
+        {
+            return Err(Status::resource_exhausted(format!(
+                "too many calls with a wrong token from {ip}: refused for up to {} s",
+                self.window.as_secs()
+            )));
+        }
         let given = req
             .metadata()
             .get(pb::AUTH_HEADER)
@@ -57,6 +99,9 @@ impl tonic::service::Interceptor for Auth {
             .and_then(|v| v.strip_prefix("Bearer "));
         if given.is_some_and(|g| same_secret(g.as_bytes(), token.as_bytes())) {
             return Ok(req);
+        }
+        if let Some(ip) = ip {
+            self.count(ip, true, now);
         }
         let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
         // Logged with the peer, but rate-limited: the first ten, then powers of two.
@@ -95,9 +140,13 @@ impl FarmRpc for FarmService {
             .remote_addr()
             .map_or_else(|| "unknown".to_string(), |a| a.to_string());
         let mut inbound = req.into_inner();
-        let first = tokio::time::timeout(HELLO_TIMEOUT, inbound.message())
+        let hello_timeout = self.farm.config().hello_timeout;
+        let first = tokio::time::timeout(hello_timeout, inbound.message())
             .await
-            .map_err(|_| Status::deadline_exceeded("no hello within 10 s"))??;
+            .map_err(|_| {
+                tracing::warn!("closed a stream from {peer}: no hello within {hello_timeout:?}");
+                Status::deadline_exceeded(format!("no hello within {hello_timeout:?}"))
+            })??;
         let Some(pb::WorkerMessage {
             msg: Some(In::Hello(hello)),
         }) = first
@@ -123,11 +172,19 @@ impl FarmRpc for FarmService {
         }
         let (tx, rx) = mpsc::unbounded_channel();
         let farm = self.farm.clone();
-        let Some(id) = farm.register(&hello, peer, tx.clone()) else {
-            return Err(Status::permission_denied(format!(
-                "worker {} is blocklisted for this job",
-                hello.name
-            )));
+        let id = match farm.register(&hello, peer, tx.clone()) {
+            Ok(id) => id,
+            Err(Refusal::Blocklisted) => {
+                return Err(Status::permission_denied(format!(
+                    "worker {} is blocklisted for this job",
+                    hello.name
+                )));
+            }
+            Err(Refusal::Full(max)) => {
+                return Err(Status::resource_exhausted(format!(
+                    "{max} workers are connected, the most this coordinator takes (--max-workers)"
+                )));
+            }
         };
         let scene = farm.scene();
         let _ = tx.send(Ok(pb::CoordinatorMessage {
@@ -226,8 +283,10 @@ pub async fn serve(
     let service = FarmServer::new(FarmService { farm })
         .max_decoding_message_size(cfg.max_message_bytes)
         .max_encoding_message_size(cfg.max_message_bytes);
-    let service = InterceptedService::new(service, Auth::new(cfg.token.as_deref()));
+    let auth = Auth::new(cfg.token.as_deref(), cfg.max_failed_auth, cfg.auth_window);
+    let service = InterceptedService::new(service, auth);
     let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(Some(cfg.max_streams_per_connection))
         .http2_keepalive_interval(Some(Duration::from_secs(5)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         // Tasks are hundreds of kilobytes: HTTP/2's default 64 KiB windows would stall
@@ -243,11 +302,11 @@ pub async fn serve(
     let result = builder
         .add_service(service)
         .serve_with_incoming_shutdown(
-            TcpListenerStream::new(listener).map(|conn| {
-                if let Ok(c) = &conn {
+            TcpListenerStream::new(listener).map(move |conn| {
+                conn.map(|c| {
                     let _ = c.set_nodelay(true);
-                }
-                conn
+                    FirstByteDeadline::new(c, cfg.handshake_timeout)
+                })
             }),
             shutdown,
         )
@@ -261,4 +320,109 @@ pub async fn bind(addr: &str) -> std::io::Result<(tokio::net::TcpListener, Socke
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let local = listener.local_addr()?;
     Ok((listener, local))
+}
+
+mod deadline {
+    //! A TCP stream that fails its reads if the peer has not sent the first
+    //! [`HANDSHAKE_BYTES`] bytes (HTTP/2's client preface; a TLS ClientHello is longer) within a
+    //! deadline of the accept: a client that connects and stalls (slowloris), or sends a few
+    //! bytes and stalls, is closed then; the handshakes of HTTP/2 and TLS would wait for it
+    //! forever. After them, HTTP/2 keepalive pings close a peer that stops answering.
+
+    use std::io;
+    use std::pin::Pin;
+    use std::task::{Context, Poll};
+    use std::time::Duration;
+
+    use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+    use tokio::net::TcpStream;
+    use tokio::time::Sleep;
+    use tonic::transport::server::{Connected, TcpConnectInfo};
+
+    /// Bytes the peer must send before the deadline: the length of HTTP/2's client preface.
+    pub const HANDSHAKE_BYTES: usize = 24;
+
+    /// `TcpStream` with a deadline for the peer's first bytes.
+    pub struct FirstByteDeadline {
+        inner: TcpStream,
+        /// Until [`HANDSHAKE_BYTES`] have arrived.
+        deadline: Option<Pin<Box<Sleep>>>,
+        received: usize,
+    }
+
+    impl FirstByteDeadline {
+        /// `inner`, closed unless its peer sends a byte within `timeout`.
+        pub fn new(inner: TcpStream, timeout: Duration) -> FirstByteDeadline {
+            FirstByteDeadline {
+                inner,
+                deadline: Some(Box::pin(tokio::time::sleep(timeout))),
+                received: 0,
+            }
+        }
+    }
+
+    impl AsyncRead for FirstByteDeadline {
+        fn poll_read(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            buf: &mut ReadBuf<'_>,
+        ) -> Poll<io::Result<()>> {
+            let before = buf.filled().len();
+            let poll = Pin::new(&mut self.inner).poll_read(cx, buf);
+            if let Poll::Ready(Ok(())) = &poll {
+                self.received += buf.filled().len() - before;
+                if self.received >= HANDSHAKE_BYTES {
+                    self.deadline = None;
+                }
+            }
+            if !matches!(poll, Poll::Ready(Err(_)))
+                && let Some(deadline) = &mut self.deadline
+                && deadline.as_mut().poll(cx).is_ready()
+            {
+                return Poll::Ready(Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    "the peer did not start its handshake before the timeout",
+                )));
+            }
+            poll
+        }
+    }
+
+    impl AsyncWrite for FirstByteDeadline {
+        fn poll_write(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            buf: &[u8],
+        ) -> Poll<io::Result<usize>> {
+            Pin::new(&mut self.inner).poll_write(cx, buf)
+        }
+
+        fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_flush(cx)
+        }
+
+        fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_shutdown(cx)
+        }
+
+        fn poll_write_vectored(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            bufs: &[io::IoSlice<'_>],
+        ) -> Poll<io::Result<usize>> {
+            Pin::new(&mut self.inner).poll_write_vectored(cx, bufs)
+        }
+
+        fn is_write_vectored(&self) -> bool {
+            self.inner.is_write_vectored()
+        }
+    }
+
+    impl Connected for FirstByteDeadline {
+        type ConnectInfo = TcpConnectInfo;
+
+        fn connect_info(&self) -> Self::ConnectInfo {
+            self.inner.connect_info()
+        }
+    }
 }
