@@ -130,6 +130,47 @@ pub fn check_uri(scene: &Path, base: &Path, what: &str, uri: &str) -> Result<All
     Ok(Allowed::File(real))
 }
 
+/// Checks what the `gltf` crate (1.4.1) unwraps without checking, found by the `gltf_load`
+/// fuzz target: each primitive's POSITION accessor must exist (its validation indexes it to
+/// look at its bounds), and each image must have a URI or a buffer view with a MIME type
+/// (`Image::source` unwraps them).
+pub fn check_before_validation(scene: &Path, document: &gltf::Document) -> Result<()> {
+    let json = document.as_json();
+    for (i, image) in json.images.iter().enumerate() {
+        let why = match (&image.buffer_view, &image.uri, &image.mime_type) {
+            (Some(_), _, None) => "a buffer view but no mimeType",
+            (None, None, _) => "neither a uri nor a buffer view",
+            _ => continue,
+        };
+        return Err(Error::Gltf {
+            path: scene.to_path_buf(),
+            message: format!("image {i}: has {why}"),
+        });
+    }
+    for (m, mesh) in json.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            let position = primitive
+                .attributes
+                .get(&gltf::json::validation::Checked::Valid(
+                    gltf::Semantic::Positions,
+                ));
+            if let Some(index) = position
+                && index.value() >= json.accessors.len()
+            {
+                return Err(Error::Gltf {
+                    path: scene.to_path_buf(),
+                    message: format!(
+                        "mesh {m} primitive {p}: POSITION accessor {} does not exist ({} accessors)",
+                        index.value(),
+                        json.accessors.len()
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Checks the scene file's size before it is read.
 pub fn check_file_size(path: &Path, limits: &LoadLimits) -> Result<()> {
     let meta = std::fs::metadata(path).map_err(|source| Error::Io {

@@ -62,22 +62,30 @@ pub fn load_with(path: &Path, limits: &LoadLimits) -> Result<Loaded> {
         path: path.to_path_buf(),
         source,
     })?;
-    let gltf_err = |e: gltf::Error| Error::Gltf {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let gltf = match gltf::Gltf::from_slice(&bytes) {
-        Err(gltf::Error::Validation(errors)) if only_quantization_unsupported(&errors) => {
-            // KHR_mesh_quantization is not known to the gltf crate: accept it and dequantize
-            // attributes ourselves (see `read_attribute`).
-            gltf::Gltf::from_slice_without_validation(&bytes).map_err(gltf_err)?
-        }
-        other => other.map_err(gltf_err)?,
-    };
     let base = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
+    load_bytes(path, base, &bytes, limits)
+}
+
+/// Loads the glTF or GLB document `bytes`, named `path` in messages, whose relative URIs
+/// are read from the folder `base` (within the rules of [`crate::gltf_guard`]).
+pub fn load_bytes(path: &Path, base: &Path, bytes: &[u8], limits: &LoadLimits) -> Result<Loaded> {
+    let gltf_err = |e: gltf::Error| Error::Gltf {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let unchecked = gltf::Gltf::from_slice_without_validation(bytes).map_err(gltf_err)?;
+    gltf_guard::check_before_validation(path, &unchecked.document)?;
+    let gltf = match gltf::Gltf::from_slice(bytes) {
+        Err(gltf::Error::Validation(errors)) if only_quantization_unsupported(&errors) => {
+            // KHR_mesh_quantization is not known to the gltf crate: accept it and dequantize
+            // attributes ourselves (see `read_attribute`).
+            gltf::Gltf::from_slice_without_validation(bytes).map_err(gltf_err)?
+        }
+        other => other.map_err(gltf_err)?,
+    };
     gltf_guard::check_buffers(path, base, &gltf.document, limits)?;
     let buffers = gltf::import_buffers(&gltf.document, Some(base), gltf.blob.clone())
         .map_err(|e| buffer_error(path, base, &gltf.document, e))?;

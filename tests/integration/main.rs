@@ -8,6 +8,7 @@ mod farm;
 mod farm_abuse;
 mod farm_protocol;
 mod furnace;
+mod fuzz_regressions;
 mod hostile_scenes;
 mod identity;
 mod lights;

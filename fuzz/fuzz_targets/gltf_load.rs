@@ -1,0 +1,9 @@
+//! libFuzzer target: [`targets::gltf_load`].
+#![no_main]
+
+// Each target uses one of the shared bodies.
+#[allow(dead_code)]
+#[path = "../src/targets.rs"]
+mod targets;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| targets::gltf_load(data));
