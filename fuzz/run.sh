@@ -14,7 +14,7 @@ targets=(gltf_load coordinator_messages worker_messages)
 cargo fuzz build -O
 for t in "${targets[@]}"; do
     mkdir -p "corpus/$t"
-    cp -n regressions/"$t"/* "corpus/$t/" 2>/dev/null || true
+    cp -n regressions/"$t"/* seeds/"$t"/* "corpus/$t/" 2>/dev/null || true
 done
 cp -n ../scenes/*.gltf corpus/gltf_load/ 2>/dev/null || true
 if [ -d ../../shared/scenes ]; then

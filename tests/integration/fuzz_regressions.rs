@@ -23,20 +23,71 @@ const TARGETS: [(&str, Target); 3] = [
     ("worker_messages", targets::worker_messages),
 ];
 
+/// The files of `fuzz/KIND/TARGET/` (none if the folder is absent).
+fn kept(kind: &str, target: &str) -> Vec<Vec<u8>> {
+    let dir = repo_root().join("fuzz").join(kind).join(target);
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    entries
+        .map(|e| std::fs::read(e.expect("entry").path()).expect("input"))
+        .collect()
+}
+
 #[test]
 fn every_kept_fuzz_input_runs_to_an_answer() {
     let mut replayed = 0;
     for (name, target) in TARGETS {
-        let dir = repo_root().join("fuzz/regressions").join(name);
-        let entries = std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
-        for entry in entries {
-            let path = entry.expect("entry").path();
-            let bytes = std::fs::read(&path).expect("input");
-            target(&bytes);
+        for bytes in kept("regressions", name).iter().chain(&kept("seeds", name)) {
+            target(bytes);
             replayed += 1;
         }
     }
-    assert!(replayed >= 3, "only {replayed} inputs kept");
+    assert!(replayed >= 10, "only {replayed} inputs kept");
+}
+
+#[test]
+fn the_message_seeds_are_valid_tasks_and_results() {
+    // Seeds the fuzzer mutates must reach deep code: a task that traces, a result that
+    // decodes (they were written by hand; the protocol may move on).
+    let bvh = clustrace_common::bvh::Bvh::build(
+        &clustrace_common::procedural::cornell_box()
+            .to_scene()
+            .positions,
+    );
+    let tasks = kept("seeds", "worker_messages");
+    assert_eq!(tasks.len(), 4);
+    for bytes in &tasks {
+        let Some(pb::coordinator_message::Msg::Task(t)) =
+            pb::CoordinatorMessage::decode(&bytes[..])
+                .expect("decodes")
+                .msg
+        else {
+            panic!("not a task");
+        };
+        let kind = if t.kind == 1 {
+            clustrace_worker::RayKind::Occlusion
+        } else {
+            clustrace_worker::RayKind::Closest
+        };
+        let (_, counters) = clustrace_worker::trace_packed(
+            &bvh,
+            kind,
+            clustrace_common::trace::Traversal::PerRay,
+            &t.rays,
+            &t.cluster_sizes,
+        )
+        .expect("the seed traces");
+        assert_eq!(counters.rays, 49);
+    }
+    for bytes in kept("seeds", "coordinator_messages") {
+        let Some(pb::worker_message::Msg::Result(r)) =
+            pb::WorkerMessage::decode(&bytes[..]).expect("decodes").msg
+        else {
+            panic!("not a result");
+        };
+        assert_eq!(wire::decode_hits(&r.hits).expect("hits").len(), 8);
+    }
 }
 
 fn task(rays: Vec<u8>, cluster_sizes: Vec<u32>, kind: i32, traversal: i32) -> Vec<u8> {
