@@ -165,6 +165,8 @@ fn refusals_name_what_is_wrong() {
             bytes.extend_from_slice(&chunk.data);
         }
         assert_eq!(blake3::hash(&bytes).as_bytes(), &s.farm.scene().hash);
+        // The scene's own bytes and nothing else: its packed triangles.
+        assert!(bytes == wire::encode_geometry(&cornell_box().to_scene().positions));
     });
     assert!(
         s.farm.stats().workers.is_empty(),

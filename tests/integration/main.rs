@@ -9,6 +9,7 @@ mod farm_abuse;
 mod farm_protocol;
 mod furnace;
 mod fuzz_regressions;
+mod hostile_coordinator;
 mod hostile_scenes;
 mod identity;
 mod lights;
