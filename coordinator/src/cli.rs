@@ -215,7 +215,8 @@ pub struct FarmArgs {
     /// Farm: workers that must be ready before the render starts.
     #[arg(long, default_value_t = 1)]
     pub min_workers: usize,
-    /// Farm: shared token every worker must present.
+    /// Farm: shared token every worker must present (required with --listen on an address
+    /// other than loopback).
     #[arg(long, env = "CLUSTRACE_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Farm: TLS certificate chain (PEM) of the coordinator; with --tls-key.
@@ -271,6 +272,14 @@ impl FarmArgs {
         {
             bail!("--token must be non-empty printable ASCII without spaces");
         }
+        if let Some(addr) = &self.listen
+            && self.token.is_none()
+            && !is_loopback(addr)
+        {
+            bail!(
+                "--listen {addr} serves the network: set --token (or CLUSTRACE_TOKEN) so that every call is authenticated"
+            );
+        }
         if self.max_message_bytes < 64 << 10 {
             bail!("--max-message-bytes must be at least 65536");
         }
@@ -305,6 +314,16 @@ impl FarmArgs {
             farm_slot: None,
         })
     }
+}
+
+/// Whether `addr` (HOST:PORT) listens on loopback only.
+fn is_loopback(addr: &str) -> bool {
+    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
 }
 
 /// The clustering options, shared by `render` and `bench`.

@@ -236,3 +236,26 @@ fn wrong_tokens_are_rate_limited_per_address() {
         }
     });
 }
+
+#[test]
+fn serving_the_network_without_a_token_is_refused() {
+    let dir = std::env::temp_dir().join(format!("clustrace-notoken-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let out = dir.join("x.exr");
+    for listen in ["0.0.0.0:0", "[::]:0", "192.0.2.1:7878"] {
+        let o = std::process::Command::new(clustrace_tests::binary("clustrace"))
+            .arg("render")
+            .arg(clustrace_tests::repo_root().join("scenes/cornell-box.gltf"))
+            .arg("-o")
+            .arg(&out)
+            .args(["--listen", listen])
+            .env_remove("CLUSTRACE_TOKEN")
+            .output()
+            .expect("run");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{listen}: {err}");
+        assert!(err.contains("set --token"), "{listen}: {err}");
+        assert!(!out.exists());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
