@@ -17,7 +17,7 @@ use clustrace_common::gltf_load;
 use clustrace_common::trace::Traversal;
 
 use crate::backend::LocalBackend;
-use crate::cluster::{ClusterParams, ClusterPolicy};
+use crate::cluster::{ClusterParams, ClusterPolicy, KeyOrder};
 use crate::farm::job::{FarmJob, render_on_farm};
 use crate::farm::service::TlsFiles;
 use crate::farm::{FarmConfig, Schedule};
@@ -343,6 +343,10 @@ pub struct ClusterArgs {
     /// Clustering: clusters above this size are split.
     #[arg(long, default_value_t = 4096)]
     pub cluster_max: u32,
+    /// Clustering: sort by direction bin first (clusters of one direction follow each other)
+    /// or by origin cell first. Never changes the image.
+    #[arg(long, value_enum, default_value_t = KeyOrder::Direction)]
+    pub cluster_order: KeyOrder,
 }
 
 impl ClusterArgs {
@@ -357,6 +361,7 @@ impl ClusterArgs {
             min_size: self.cluster_min,
             max_size: self.cluster_max,
             auto_size: self.cluster_eps.is_none() && self.cluster_cell.is_none(),
+            order: self.cluster_order,
         }
     }
 }

@@ -31,6 +31,30 @@ pub struct ClusterParams {
     /// Choose `dir_bins` and `origin_level` per depth from the depth's ray count
     /// ([`ClusterParams::sized_for`]); when false they are used as given.
     pub auto_size: bool,
+    /// Which half of the key sorts first: clusters of one direction bin follow each other
+    /// across the scene, or clusters of one origin cell follow each other across directions.
+    pub order: KeyOrder,
+}
+
+/// The major half of a cluster key.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum KeyOrder {
+    /// Direction bin, then origin cell (the paper's grouping by direction first).
+    #[default]
+    Direction,
+    /// Origin cell, then direction bin.
+    Origin,
 }
 
 impl Default for ClusterParams {
@@ -43,6 +67,7 @@ impl Default for ClusterParams {
             min_size: 256,
             max_size: 4096,
             auto_size: true,
+            order: KeyOrder::Direction,
         }
     }
 }
@@ -174,13 +199,21 @@ pub fn key(ray: &Ray, lo: Vec3, hi: Vec3, params: &ClusterParams) -> u64 {
     let rel = ((ray.origin - lo) / (hi - lo).max(Vec3::splat(1e-30))).clamp(Vec3::ZERO, Vec3::ONE);
     let q = |c: f32| ((c * cells as f32) as u32).min(cells - 1);
     let cell = morton3(q(rel.x), q(rel.y), q(rel.z));
-    dir_bin << (3 * params.origin_level) | cell
+    match params.order {
+        KeyOrder::Direction => dir_bin << (3 * params.origin_level) | cell,
+        KeyOrder::Origin => cell << dir_bits(params) | dir_bin,
+    }
+}
+
+/// Bits of a key's direction bin.
+fn dir_bits(params: &ClusterParams) -> u32 {
+    let dir = u64::from(params.dir_bins) * u64::from(params.dir_bins);
+    64 - (dir.max(2) - 1).leading_zeros()
 }
 
 /// Number of bits a key of `params` uses.
 pub fn key_bits(params: &ClusterParams) -> u32 {
-    let dir = u64::from(params.dir_bins) * u64::from(params.dir_bins);
-    (64 - (dir.max(2) - 1).leading_zeros()) + 3 * params.origin_level
+    dir_bits(params) + 3 * params.origin_level
 }
 
 /// Sorts `(key, id)` pairs by key with an LSD radix sort over the low `bits` bits; stable,
@@ -303,6 +336,7 @@ mod tests {
             min_size: 16,
             max_size: 64,
             auto_size: false,
+            order: KeyOrder::Direction,
         };
         let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         let mut seen = c.order.clone();
@@ -339,6 +373,7 @@ mod tests {
             min_size: 1,
             max_size: 1000,
             auto_size: false,
+            order: KeyOrder::Direction,
         };
         let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         assert_eq!(c.clusters.len(), 2);
@@ -415,5 +450,40 @@ mod tests {
         assert_eq!(morton3(1, 0, 0), 1);
         assert_eq!(morton3(0, 1, 0), 2);
         assert_eq!(morton3(1, 1, 1), 7);
+    }
+
+    #[test]
+    fn origin_major_keys_keep_a_cells_rays_together_across_directions() {
+        let (lo, hi) = (Vec3::ZERO, Vec3::ONE);
+        let ray = |x: f32, d: Vec3| Ray {
+            origin: Vec3::new(x, 0.5, 0.5),
+            dir: d.normalize(),
+            t_max: f32::INFINITY,
+        };
+        // Two cells (x < 0.5, x > 0.5) times two directions (+z, -z), interleaved.
+        let rays = [
+            ray(0.1, Vec3::Z),
+            ray(0.9, -Vec3::Z),
+            ray(0.1, -Vec3::Z),
+            ray(0.9, Vec3::Z),
+        ];
+        let ids = [0, 1, 2, 3];
+        let params = |order| ClusterParams {
+            dir_bins: 2,
+            origin_level: 1,
+            min_size: 1,
+            max_size: 8,
+            auto_size: false,
+            order,
+        };
+        let cell = |id: u32| rays[id as usize].origin.x > 0.5;
+        let dir = |id: u32| rays[id as usize].dir.z > 0.0;
+        let by_origin = cluster(&rays, &ids, lo, hi, &params(KeyOrder::Origin)).order;
+        assert_eq!(cell(by_origin[0]), cell(by_origin[1]), "{by_origin:?}");
+        assert_eq!(cell(by_origin[2]), cell(by_origin[3]), "{by_origin:?}");
+        let by_dir = cluster(&rays, &ids, lo, hi, &params(KeyOrder::Direction)).order;
+        assert_eq!(dir(by_dir[0]), dir(by_dir[1]), "{by_dir:?}");
+        assert_eq!(dir(by_dir[2]), dir(by_dir[3]), "{by_dir:?}");
+        assert_ne!(cell(by_dir[0]), cell(by_dir[1]), "{by_dir:?}");
     }
 }

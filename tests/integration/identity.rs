@@ -6,7 +6,7 @@ use std::path::Path;
 use clustrace_common::gltf_load;
 use clustrace_common::procedural;
 use clustrace_common::trace::Traversal;
-use clustrace_coordinator::cluster::{ClusterParams, ClusterPolicy};
+use clustrace_coordinator::cluster::{ClusterParams, ClusterPolicy, KeyOrder};
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
 use clustrace_tests::{render_film, shared_scenes};
 
@@ -45,6 +45,7 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         min_size: 1,
         max_size: 8,
         auto_size: false,
+        order: KeyOrder::Direction,
     };
     let big = ClusterParams {
         dir_bins: 2,
@@ -52,6 +53,7 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         min_size: 256,
         max_size: 100_000,
         auto_size: false,
+        order: KeyOrder::Origin,
     };
     let all = base.max_paths_in_flight;
     let variants = [
