@@ -343,9 +343,9 @@ pub struct ClusterArgs {
     /// Clustering: clusters above this size are split.
     #[arg(long, default_value_t = 4096)]
     pub cluster_max: u32,
-    /// Clustering: sort by direction bin first (clusters of one direction follow each other)
-    /// or by origin cell first. Never changes the image.
-    #[arg(long, value_enum, default_value_t = KeyOrder::Direction)]
+    /// Clustering: sort by origin cell first (clusters born in one region follow each
+    /// other) or by direction bin first. Never changes the image.
+    #[arg(long, value_enum, default_value_t = KeyOrder::Origin)]
     pub cluster_order: KeyOrder,
 }
 

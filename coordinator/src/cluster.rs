@@ -67,7 +67,7 @@ impl Default for ClusterParams {
             min_size: 256,
             max_size: 4096,
             auto_size: true,
-            order: KeyOrder::Direction,
+            order: KeyOrder::Origin,
         }
     }
 }

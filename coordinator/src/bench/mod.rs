@@ -442,11 +442,23 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             continue;
         }
         let scene = make()?;
+        // A model without emitters is lit by a white sky (else it would render black, and
+        // the dark-scene skip would trace nothing).
+        let lit = RenderSettings {
+            background: if scene.materials.iter().any(|m| m.is_emissive())
+                || !scene.punctual_lights.is_empty()
+            {
+                settings.background
+            } else {
+                glam::Vec3::ONE
+            },
+            ..settings.clone()
+        };
         let r = pool.install(|| {
             bench_scene(
                 name,
                 scene,
-                &settings,
+                &lit,
                 repeat,
                 args.rays_only,
                 layout_rays,

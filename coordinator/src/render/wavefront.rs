@@ -69,9 +69,15 @@ fn order_rays(
             return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &params);
         }
     }
+    // Unsorted, in path order: fixed chunks. A stream amortizes each node fetch over its
+    // rays, so clustered mode's streams take chunks of the largest cluster size.
+    let chunk = match (settings.mode, settings.traversal) {
+        (Mode::Clustered, Traversal::Stream) => settings.cluster.max_size.max(1),
+        _ => settings.chunk_size,
+    };
     Clustering {
         order: ids.to_vec(),
-        clusters: cluster::chunks(ids.len(), settings.chunk_size),
+        clusters: cluster::chunks(ids.len(), chunk),
     }
 }
 
