@@ -19,7 +19,7 @@ done
 cp -n ../scenes/*.gltf corpus/gltf_load/ 2>/dev/null || true
 if [ -d ../../shared/scenes ]; then
     find ../../shared/scenes -type f \( -name '*.glb' -o -name '*.gltf' \) -size -1024k \
-        -exec sh -c 'cp -n "$1" "corpus/gltf_load/$(echo "$1" | tr "/ " "__")"' _ {} \;
+        -exec sh -c 'f=${1#../../shared/scenes/}; cp -n "$1" "corpus/gltf_load/$(echo "$f" | tr "/ " "__")"' _ {} \;
 fi
 for t in "${targets[@]}"; do
     echo "== fuzz $t for ${seconds}s ($(ls "corpus/$t" | wc -l) seeds)"

@@ -235,12 +235,26 @@ fn encoded_image(
 ) -> Result<Option<Vec<u8>>> {
     let what = format!("image {}", image.index());
     Ok(match image.source() {
-        gltf::image::Source::View { view, .. } => buffers
-            .get(view.buffer().index())
-            .and_then(|b| {
+        gltf::image::Source::View { view, .. } => {
+            // The gltf crate slices the view unchecked when it decodes the image (found by
+            // the `gltf_load` fuzz target): a view past its buffer's end is refused here.
+            let bytes = buffers.get(view.buffer().index()).and_then(|b| {
                 b.0.get(view.offset()..view.offset().checked_add(view.length())?)
-            })
-            .map(<[u8]>::to_vec),
+            });
+            match bytes {
+                Some(b) => Some(b.to_vec()),
+                None => {
+                    return Err(Error::Gltf {
+                        path: scene.to_path_buf(),
+                        message: format!(
+                            "{what}: buffer view {} reads past the end of buffer {}",
+                            view.index(),
+                            view.buffer().index()
+                        ),
+                    });
+                }
+            }
+        }
         gltf::image::Source::Uri { uri, .. } => match check_uri(scene, base, &what, uri)? {
             Allowed::Data => uri
                 .split_once(";base64,")
