@@ -40,6 +40,14 @@ pub fn shared_scenes() -> Option<PathBuf> {
     }
 }
 
+/// An empty directory `clustrace-NAME-PID` in the system's temporary directory.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("clustrace-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
 /// Renders `prepared` with `settings` on a pool of `threads` threads.
 pub fn render_film(
     prepared: &Prepared,

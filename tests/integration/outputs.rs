@@ -16,14 +16,7 @@ use clustrace_coordinator::backend::LocalBackend;
 use clustrace_coordinator::output::{Outputs, Preview};
 use clustrace_coordinator::render::observer::Fanout;
 use clustrace_coordinator::render::{self, Observer, PassDone, Position, Prepared, RenderSettings};
-use clustrace_tests::{binary, render_film, repo_root};
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("clustrace-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
-}
+use clustrace_tests::{binary, render_film, repo_root, temp_dir};
 
 const WALL_COLOR: Vec3 = Vec3::new(0.2, 0.5, 0.8);
 const WALL_DISTANCE: f32 = 2.0;

@@ -3,7 +3,7 @@
 //! included; a coordinator killed mid-render resumes to the same bytes, also on the farm; a
 //! checkpoint of another render is refused, naming what differs.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -15,7 +15,7 @@ use clustrace_coordinator::render::adaptive::Adaptive;
 use clustrace_coordinator::render::{
     self, Mode, Observer, PassDone, Position, Prepared, RenderSettings, Resume,
 };
-use clustrace_tests::{binary, render_film, repo_root};
+use clustrace_tests::{binary, render_film, repo_root, temp_dir};
 
 /// Keeps a copy of the film and position after every pass.
 #[derive(Default)]
@@ -96,13 +96,6 @@ fn an_adaptive_render_resumed_from_any_pass_is_the_uninterrupted_one() {
     assert!(a.rounds >= 3 && a.pixels_stopped_early > 0, "{a:?}");
     assert!((0..16 * 12).any(|p| film.samples(p) < 64));
     resume_from_every_pass(&prepared, &settings, Mode::Wavefront);
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("clustrace-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
 }
 
 /// `clustrace render` of the bundled scene, sized to take a few seconds in a debug build.
