@@ -288,17 +288,23 @@ pub fn check_writable(path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The encoding of every EXR written: RLE-compressed 64×64 tiles in increasing order.
+fn exr_encoding() -> exr::prelude::Encoding {
+    use exr::prelude::*;
+    Encoding {
+        compression: Compression::RLE,
+        blocks: Blocks::Tiles(Vec2(64, 64)),
+        line_order: LineOrder::Increasing,
+    }
+}
+
 /// Writes `pixels` (linear RGBA) as a 32-bit float OpenEXR file, atomically: RLE-compressed
 /// 64×64 tiles in increasing order, so the same pixels always give the same bytes (the exr
 /// crate's default order is "unspecified": tiles compressed in parallel are written as they
 /// finish, and the file's bytes then depend on timing).
 pub fn write_exr(path: &Path, width: u32, height: u32, pixels: &[[f32; 4]]) -> Result<()> {
     use exr::prelude::*;
-    let encoding = Encoding {
-        compression: Compression::RLE,
-        blocks: Blocks::Tiles(Vec2(64, 64)),
-        line_order: LineOrder::Increasing,
-    };
+    let encoding = exr_encoding();
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
         let p = pixels[y * width as usize + x];
         (p[0], p[1], p[2], p[3])
@@ -369,11 +375,7 @@ pub fn write_exr_channels(
     extra: &[(&str, Vec<f32>)],
 ) -> Result<()> {
     use exr::prelude::*;
-    let encoding = Encoding {
-        compression: Compression::RLE,
-        blocks: Blocks::Tiles(Vec2(64, 64)),
-        line_order: LineOrder::Increasing,
-    };
+    let encoding = exr_encoding();
     let mut channels: SmallVec<[AnyChannel<FlatSamples>; 4]> = ["R", "G", "B", "A"]
         .iter()
         .enumerate()

@@ -20,7 +20,6 @@
 //! never change a sample.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
@@ -202,12 +201,6 @@ fn decode(bytes: &[u8], fingerprint: &Value) -> Result<Resume> {
     let position: Position =
         serde_json::from_value(meta["position"].clone()).context("bad position")?;
     Ok(Resume { film, position })
-}
-
-/// The observer of `--checkpoint`, if asked for.
-pub fn observer(dir: Option<&Path>, fingerprint: &Value) -> Result<Option<Arc<dyn Observer>>> {
-    dir.map(|d| Checkpointer::new(d, fingerprint.clone()).map(|c| Arc::new(c) as Arc<dyn Observer>))
-        .transpose()
 }
 
 #[cfg(test)]

@@ -667,7 +667,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
                 "clustrace: resuming {}: {} of {} paths already rendered",
                 dir.display(),
                 r.position.done,
-                u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp)
+                settings.paths()
             );
             Some(r)
         }
@@ -688,7 +688,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
     let mut observers: Vec<Arc<dyn render::Observer>> =
         vec![Arc::new(crate::progress::Progress::new(
             style,
-            u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp),
+            settings.paths(),
             settings.max_paths_in_flight as u64,
             settings.max_depth,
         ))];
@@ -714,9 +714,7 @@ fn render_command(args: &RenderArgs) -> Result<()> {
                 height: settings.height,
                 spp: settings.spp,
                 mode: settings.mode.name().into(),
-                total: u64::from(settings.width)
-                    * u64::from(settings.height)
-                    * u64::from(settings.spp),
+                total: settings.paths(),
             },
             slot.clone(),
         );

@@ -21,7 +21,7 @@ use pb::farm_server::{Farm as FarmRpc, FarmServer};
 use pb::worker_message::Msg as In;
 
 use super::{Farm, Refusal, hex};
-use deadline::FirstByteDeadline;
+use deadline::HandshakeDeadline;
 
 /// Addresses whose failed calls are remembered at most; beyond, the oldest windows go.
 const MAX_TRACKED_PEERS: usize = 4096;
@@ -305,7 +305,7 @@ pub async fn serve(
             TcpListenerStream::new(listener).map(move |conn| {
                 conn.map(|c| {
                     let _ = c.set_nodelay(true);
-                    FirstByteDeadline::new(c, cfg.handshake_timeout)
+                    HandshakeDeadline::new(c, cfg.handshake_timeout)
                 })
             }),
             shutdown,
@@ -343,17 +343,17 @@ mod deadline {
     pub const HANDSHAKE_BYTES: usize = 24;
 
     /// `TcpStream` with a deadline for the peer's first bytes.
-    pub struct FirstByteDeadline {
+    pub struct HandshakeDeadline {
         inner: TcpStream,
         /// Until [`HANDSHAKE_BYTES`] have arrived.
         deadline: Option<Pin<Box<Sleep>>>,
         received: usize,
     }
 
-    impl FirstByteDeadline {
+    impl HandshakeDeadline {
         /// `inner`, closed unless its peer sends a byte within `timeout`.
-        pub fn new(inner: TcpStream, timeout: Duration) -> FirstByteDeadline {
-            FirstByteDeadline {
+        pub fn new(inner: TcpStream, timeout: Duration) -> HandshakeDeadline {
+            HandshakeDeadline {
                 inner,
                 deadline: Some(Box::pin(tokio::time::sleep(timeout))),
                 received: 0,
@@ -361,7 +361,7 @@ mod deadline {
         }
     }
 
-    impl AsyncRead for FirstByteDeadline {
+    impl AsyncRead for HandshakeDeadline {
         fn poll_read(
             mut self: Pin<&mut Self>,
             cx: &mut Context<'_>,
@@ -388,7 +388,7 @@ mod deadline {
         }
     }
 
-    impl AsyncWrite for FirstByteDeadline {
+    impl AsyncWrite for HandshakeDeadline {
         fn poll_write(
             mut self: Pin<&mut Self>,
             cx: &mut Context<'_>,
@@ -418,7 +418,7 @@ mod deadline {
         }
     }
 
-    impl Connected for FirstByteDeadline {
+    impl Connected for HandshakeDeadline {
         type ConnectInfo = TcpConnectInfo;
 
         fn connect_info(&self) -> Self::ConnectInfo {

@@ -192,6 +192,11 @@ pub enum RenderError {
 pub const MIN_RELATIVE_RESOLUTION: f32 = 1.0 / 1024.0;
 
 impl RenderSettings {
+    /// Paths of the whole render: pixels × spp.
+    pub fn paths(&self) -> u64 {
+        u64::from(self.width) * u64::from(self.height) * u64::from(self.spp)
+    }
+
     /// Checks ranges before any work starts.
     pub fn validate(&self, scene: &Scene) -> Result<(), SettingsError> {
         let bad = |m: String| Err(SettingsError::Invalid(m));
@@ -326,7 +331,7 @@ pub fn render_from(
     let tiles = tile_order(settings.width, settings.height);
     let camera = settings.camera(prepared);
     let pixels = u64::from(settings.width) * u64::from(settings.height);
-    let total = pixels * u64::from(settings.spp);
+    let total = settings.paths();
     let mut stats = RenderStats {
         schema: 1,
         mode: settings.mode.name().into(),
