@@ -47,31 +47,50 @@ impl RemoteSplit {
     }
 }
 
+/// One set of rays of a batch: `rays[order[k]]` is traced into `out[k]`, cluster by cluster.
+pub struct TraceSet<'a, T> {
+    /// The rays, indexed by ray id.
+    pub rays: &'a [Ray],
+    /// Ray ids in trace order.
+    pub order: &'a [u32],
+    /// The clusters: ranges of `order` that tile it.
+    pub clusters: &'a [Cluster],
+    /// One result per entry of `order`.
+    pub out: &'a mut [T],
+}
+
+impl<T> TraceSet<'_, T> {
+    /// Whether the set has no rays.
+    pub fn is_empty(&self) -> bool {
+        self.order.is_empty()
+    }
+}
+
+/// What one set of a batch cost.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SetCost {
+    /// Traversal counters of its rays.
+    pub counters: TraceCounters,
+    /// Seconds spent on it. Where the two sets of a batch are traced together (a farm
+    /// batch), the batch's time is split between them by their workers' trace seconds.
+    pub seconds: f64,
+}
+
 /// Something that traces batches of rays against the scene.
 pub trait TraceBackend: Send + Sync {
     /// A short name for statistics.
     fn name(&self) -> String;
 
-    /// Closest hits of `rays[order[k]]`, written to `out[k]`, traced cluster by cluster
-    /// with `traversal`.
-    fn trace_closest(
+    /// Traces one batch: closest hits of the `closest` set and occlusion (true if anything
+    /// blocks the ray) of the `occluded` set; either may be empty. The two sets are
+    /// independent, so a backend may trace them together: a farm makes them one batch, so
+    /// one barrier, instead of two. Returns the cost of each set.
+    fn trace_batch(
         &self,
         traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [Hit],
-    ) -> Result<TraceCounters, TraceError>;
-
-    /// Occlusion of `rays[order[k]]` (true if anything blocks it), written to `out[k]`.
-    fn trace_occluded(
-        &self,
-        traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [bool],
-    ) -> Result<TraceCounters, TraceError>;
+        closest: TraceSet<'_, Hit>,
+        occluded: TraceSet<'_, bool>,
+    ) -> Result<(SetCost, SetCost), TraceError>;
 
     /// The time split of the trace calls since the last call of this (remote backends).
     fn take_split(&self) -> Option<RemoteSplit> {

@@ -2,14 +2,16 @@
 //! each by the shared per-cluster routine of `clustrace_common::trace`.
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use rayon::prelude::*;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
-use clustrace_common::ray::{Hit, Ray};
+use clustrace_common::ray::Hit;
 use clustrace_common::trace::Traversal;
 use clustrace_common::trace::{
-    Cluster, TraceBackend, TraceError, trace_cluster_closest, trace_cluster_occluded,
+    Cluster, SetCost, TraceBackend, TraceError, TraceSet, trace_cluster_closest,
+    trace_cluster_occluded,
 };
 
 /// Traces on this process's threads.
@@ -68,29 +70,37 @@ impl TraceBackend for LocalBackend {
         format!("local({} threads)", rayon::current_num_threads())
     }
 
-    fn trace_closest(
+    /// The closest set, then the occluded set, each timed on its own.
+    fn trace_batch(
         &self,
         traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [Hit],
-    ) -> Result<TraceCounters, TraceError> {
-        Ok(run(order, clusters, out, |ids, slot, c| {
-            trace_cluster_closest(&self.bvh, traversal, rays, ids, slot, c)
-        }))
-    }
-
-    fn trace_occluded(
-        &self,
-        traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [bool],
-    ) -> Result<TraceCounters, TraceError> {
-        Ok(run(order, clusters, out, |ids, slot, c| {
-            trace_cluster_occluded(&self.bvh, traversal, rays, ids, slot, c)
-        }))
+        closest: TraceSet<'_, Hit>,
+        occluded: TraceSet<'_, bool>,
+    ) -> Result<(SetCost, SetCost), TraceError> {
+        let t = Instant::now();
+        let counters = run(
+            closest.order,
+            closest.clusters,
+            closest.out,
+            |ids, slot, c| trace_cluster_closest(&self.bvh, traversal, closest.rays, ids, slot, c),
+        );
+        let closest_cost = SetCost {
+            counters,
+            seconds: t.elapsed().as_secs_f64(),
+        };
+        let t = Instant::now();
+        let counters = run(
+            occluded.order,
+            occluded.clusters,
+            occluded.out,
+            |ids, slot, c| {
+                trace_cluster_occluded(&self.bvh, traversal, occluded.rays, ids, slot, c)
+            },
+        );
+        let occluded_cost = SetCost {
+            counters,
+            seconds: t.elapsed().as_secs_f64(),
+        };
+        Ok((closest_cost, occluded_cost))
     }
 }

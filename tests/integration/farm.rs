@@ -294,6 +294,36 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
 }
 
 #[test]
+fn a_depths_rays_and_the_previous_depths_shadow_rays_share_one_batch() {
+    let dir = Dir::new("batches");
+    let want = reference(&dir, SMALL);
+    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
+    let stats_arg = stats.to_str().expect("utf-8");
+    let mut p = Proc::spawn(&mut render_cmd(
+        &out,
+        SMALL,
+        &["--workers", "1", "--stats-json", stats_arg],
+    ));
+    assert_same_image(&mut p, &out, &want);
+    let all: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    // One pass: a batch per depth with rays, and one more for the last depth's shadow rays.
+    assert_eq!(all["totals"]["passes"], 1, "{all}");
+    let depths = all["depths"].as_array().expect("depths");
+    let rays = |d: &serde_json::Value, kind: &str| d[kind]["rays"].as_u64().unwrap_or(0);
+    let closest_stages = depths.iter().filter(|d| rays(d, "closest") > 0).count();
+    let shadow_stages = depths.iter().filter(|d| rays(d, "shadow") > 0).count();
+    let last_shadows = depths.last().is_some_and(|d| rays(d, "shadow") > 0);
+    assert!(shadow_stages >= 2, "{all}");
+    assert_eq!(
+        all["farm"]["totals"]["batches"].as_u64(),
+        Some((closest_stages + usize::from(last_shadows)) as u64),
+        "{} closest and {shadow_stages} shadow stages: {all}",
+        closest_stages
+    );
+}
+
+#[test]
 fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
     let dir = Dir::new("remote");
     let want = reference(&dir, SMALL);

@@ -5,9 +5,10 @@
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use clustrace_common::bvh::TraceCounters;
 use clustrace_common::ray::{Hit, Ray};
-use clustrace_common::trace::{Cluster, RemoteSplit, TraceBackend, TraceError, Traversal};
+use clustrace_common::trace::{
+    Cluster, RemoteSplit, SetCost, TraceBackend, TraceError, TraceSet, Traversal,
+};
 use clustrace_common::wire;
 use clustrace_proto as pb;
 
@@ -27,73 +28,35 @@ impl RemoteBackend {
             split: Mutex::new(RemoteSplit::default()),
         }
     }
+}
 
-    fn run(
-        &self,
-        kind: Kind,
-        traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        mut write: impl FnMut(usize, Outcome) -> Result<(), TraceError>,
-    ) -> Result<TraceCounters, TraceError> {
-        let t = Instant::now();
-        let plan = self.farm.task_plan();
-        let traversal = match traversal {
-            Traversal::PerRay => pb::Traversal::PerRay,
-            Traversal::Stream => pb::Traversal::Stream,
-        };
-        let tasks: Vec<TaskSpec> =
-            cut_tasks(clusters, |remaining| match self.farm.config().schedule {
-                Schedule::Pull => plan.next(remaining),
-                // Equal tasks, two per thread, so equal shares are equal task counts.
-                Schedule::Static => order.len().div_ceil(2 * plan.threads).clamp(1, plan.max),
-            })
-            .into_iter()
-            .map(|sizes| {
-                let start = sizes.0 as usize;
-                let len: u32 = sizes.1.iter().sum();
-                let task_rays: Vec<Ray> = order[start..start + len as usize]
-                    .iter()
-                    .map(|&id| rays[id as usize])
-                    .collect();
-                TaskSpec {
-                    kind,
-                    traversal,
-                    packed: wire::encode_rays(&task_rays),
-                    rays: Arc::new(task_rays),
-                    cluster_sizes: sizes.1,
-                }
-            })
-            .collect();
-        let send_s = t.elapsed().as_secs_f64();
-        self.farm.note_encode(send_s, plan);
-        let t = Instant::now();
-        let outputs = self.farm.run_batch(tasks)?;
-        let mut split = RemoteSplit {
-            send_s,
-            wait_s: t.elapsed().as_secs_f64(),
-            ..RemoteSplit::default()
-        };
-        let mut counters = TraceCounters::default();
-        let mut at = 0;
-        for output in outputs {
-            split.worker_trace_s += output.trace_s;
-            split.receive_s += output.check_s;
-            let len = match &output.outcome {
-                Outcome::Closest(h) => h.len(),
-                Outcome::Occlusion(b) => b.len(),
-            };
-            write(at, output.outcome)?;
-            at += len;
-            counters.add(&output.counters);
-        }
-        self.split
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .add(&split);
-        Ok(counters)
-    }
+/// Cuts one set of a batch into tasks of `size(rays of the set not yet in a task)` rays.
+fn task_specs(
+    kind: Kind,
+    traversal: pb::Traversal,
+    rays: &[Ray],
+    order: &[u32],
+    clusters: &[Cluster],
+    size: impl FnMut(usize) -> usize,
+) -> Vec<TaskSpec> {
+    cut_tasks(clusters, size)
+        .into_iter()
+        .map(|(start, sizes)| {
+            let start = start as usize;
+            let len: u32 = sizes.iter().sum();
+            let task_rays: Vec<Ray> = order[start..start + len as usize]
+                .iter()
+                .map(|&id| rays[id as usize])
+                .collect();
+            TaskSpec {
+                kind,
+                traversal,
+                packed: wire::encode_rays(&task_rays),
+                rays: Arc::new(task_rays),
+                cluster_sizes: sizes,
+            }
+        })
+        .collect()
 }
 
 /// Groups consecutive clusters into tasks, splitting clusters where a task is full; a task
@@ -147,56 +110,104 @@ impl TraceBackend for RemoteBackend {
         ))
     }
 
-    fn trace_closest(
+    /// Both sets as one farm batch: the closest set's tasks first, then the occluded set's,
+    /// sized by guided self-scheduling over the whole batch, so the smallest tasks come last.
+    fn trace_batch(
         &self,
         traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [Hit],
-    ) -> Result<TraceCounters, TraceError> {
-        self.run(
+        closest: TraceSet<'_, Hit>,
+        occluded: TraceSet<'_, bool>,
+    ) -> Result<(SetCost, SetCost), TraceError> {
+        if closest.is_empty() && occluded.is_empty() {
+            return Ok((SetCost::default(), SetCost::default()));
+        }
+        let t = Instant::now();
+        let plan = self.farm.task_plan();
+        let traversal = match traversal {
+            Traversal::PerRay => pb::Traversal::PerRay,
+            Traversal::Stream => pb::Traversal::Stream,
+        };
+        let total = closest.order.len() + occluded.order.len();
+        let static_size = total.div_ceil(2 * plan.threads).clamp(1, plan.max);
+        // Pull: guided over the whole batch. Static: equal tasks, two per thread, so equal
+        // shares are equal task counts.
+        let size = |remaining: usize| match self.farm.config().schedule {
+            Schedule::Pull => plan.next(remaining),
+            Schedule::Static => static_size,
+        };
+        let later = occluded.order.len();
+        let mut tasks = task_specs(
             Kind::Closest,
             traversal,
-            rays,
-            order,
-            clusters,
-            |at, o| match o {
-                Outcome::Closest(h) => {
-                    out.get_mut(at..at + h.len())
-                        .ok_or_else(mismatch)?
-                        .copy_from_slice(&h);
-                    Ok(())
-                }
-                Outcome::Occlusion(_) => Err(mismatch()),
-            },
-        )
-    }
-
-    fn trace_occluded(
-        &self,
-        traversal: Traversal,
-        rays: &[Ray],
-        order: &[u32],
-        clusters: &[Cluster],
-        out: &mut [bool],
-    ) -> Result<TraceCounters, TraceError> {
-        self.run(
+            closest.rays,
+            closest.order,
+            closest.clusters,
+            |r| size(r + later),
+        );
+        let closest_tasks = tasks.len();
+        tasks.extend(task_specs(
             Kind::Occlusion,
             traversal,
-            rays,
-            order,
-            clusters,
-            |at, o| match o {
-                Outcome::Occlusion(b) => {
-                    out.get_mut(at..at + b.len())
+            occluded.rays,
+            occluded.order,
+            occluded.clusters,
+            size,
+        ));
+        let send_s = t.elapsed().as_secs_f64();
+        self.farm.note_encode(send_s, plan);
+        let wait = Instant::now();
+        let outputs = self.farm.run_batch(tasks)?;
+        let mut split = RemoteSplit {
+            send_s,
+            wait_s: wait.elapsed().as_secs_f64(),
+            ..RemoteSplit::default()
+        };
+        let mut costs = [SetCost::default(), SetCost::default()];
+        let mut worker_s = [0.0f64; 2];
+        let (mut hits_at, mut occluded_at) = (0, 0);
+        for (i, output) in outputs.into_iter().enumerate() {
+            let set = usize::from(i >= closest_tasks);
+            split.worker_trace_s += output.trace_s;
+            split.receive_s += output.check_s;
+            worker_s[set] += output.trace_s;
+            costs[set].counters.add(&output.counters);
+            match (set, output.outcome) {
+                (0, Outcome::Closest(h)) => {
+                    closest
+                        .out
+                        .get_mut(hits_at..hits_at + h.len())
+                        .ok_or_else(mismatch)?
+                        .copy_from_slice(&h);
+                    hits_at += h.len();
+                }
+                (1, Outcome::Occlusion(b)) => {
+                    occluded
+                        .out
+                        .get_mut(occluded_at..occluded_at + b.len())
                         .ok_or_else(mismatch)?
                         .copy_from_slice(&b);
-                    Ok(())
+                    occluded_at += b.len();
                 }
-                Outcome::Closest(_) => Err(mismatch()),
-            },
-        )
+                _ => return Err(mismatch()),
+            }
+        }
+        if hits_at != closest.out.len() || occluded_at != occluded.out.len() {
+            return Err(mismatch());
+        }
+        // The batch's time, split by the workers' trace seconds (by rays if none).
+        let seconds = t.elapsed().as_secs_f64();
+        let share = if worker_s[0] + worker_s[1] > 0.0 {
+            worker_s[0] / (worker_s[0] + worker_s[1])
+        } else {
+            closest.order.len() as f64 / total as f64
+        };
+        costs[0].seconds = seconds * share;
+        costs[1].seconds = seconds * (1.0 - share);
+        self.split
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .add(&split);
+        Ok((costs[0], costs[1]))
     }
 }
 

@@ -244,6 +244,10 @@ pub struct WorkerStats {
 /// Farm-wide counters (in `--stats-json` under `farm.totals`).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct FarmTotals {
+    /// Batches run, each ending at a barrier: one per depth of each pass, holding that
+    /// depth's rays and the previous depth's shadow rays, plus one for the last depth's
+    /// shadow rays.
+    pub batches: u64,
     /// Tasks created.
     pub tasks: u64,
     /// Dispatches (tasks plus retries).
@@ -911,6 +915,7 @@ impl Farm {
         let n = tasks.len();
         let start = Instant::now();
         let mut st = self.lock();
+        st.totals.batches += 1;
         st.totals.tasks += n as u64;
         st.tasks = tasks
             .into_iter()

@@ -19,9 +19,8 @@ use std::time::Instant;
 use glam::Vec3;
 use rayon::prelude::*;
 
-use clustrace_common::bvh::TraceCounters;
 use clustrace_common::ray::{Hit, Ray};
-use clustrace_common::trace::{TraceBackend, TraceError, Traversal};
+use clustrace_common::trace::{SetCost, TraceBackend, TraceError, TraceSet, Traversal};
 
 use super::path::{PathState, ShadingContext};
 use super::{DepthDone, Mode, Pass, PathSample, RenderSettings};
@@ -40,7 +39,6 @@ pub struct SceneFacts {
 /// What the trace stages of a pass share.
 struct StageContext<'a> {
     settings: &'a RenderSettings,
-    backend: &'a dyn TraceBackend,
     bounds: (Vec3, Vec3),
     bvh_bytes: usize,
 }
@@ -81,34 +79,38 @@ fn order_rays(
     }
 }
 
-/// One trace stage: order, trace with `trace`, scatter the results by ray id into `out`.
-fn trace_stage<T: Copy + Send + Default>(
+/// Orders one set of a batch, timing it into `stats`.
+fn order_stage(
     sc: &StageContext,
     camera_rays: bool,
     rays: &[Ray],
     ids: &[u32],
-    out: &mut [T],
     stats: &mut RayStats,
-    trace: impl FnOnce(&Clustering, &mut [T]) -> Result<TraceCounters, TraceError>,
-) -> Result<usize, TraceError> {
+) -> Clustering {
     let t = Instant::now();
     let clustering = order_rays(sc, camera_rays, rays, ids, stats);
     stats.cluster_s += t.elapsed().as_secs_f64();
+    clustering
+}
+
+/// Scatters one set's results (in trace order) back by ray id into `out`, recording its
+/// cost; returns the bytes of its order, sort pairs and sorted results.
+fn finish_stage<T: Copy>(
+    clustering: &Clustering,
+    sorted: &[T],
+    out: &mut [T],
+    cost: &SetCost,
+    stats: &mut RayStats,
+) -> usize {
     let t = Instant::now();
-    let mut sorted = vec![T::default(); clustering.order.len()];
-    let counters = trace(&clustering, &mut sorted)?;
-    for (&id, r) in clustering.order.iter().zip(&sorted) {
+    for (&id, r) in clustering.order.iter().zip(sorted) {
         out[id as usize] = *r;
     }
-    stats.traverse_s += t.elapsed().as_secs_f64();
-    stats.add_trace(&counters, &clustering.clusters);
-    if let Some(split) = sc.backend.take_split() {
-        stats.remote.get_or_insert_default().add(&split);
-    }
-    // Bytes of the order, the sort pairs and the sorted results, per ray.
-    Ok(clustering.order.capacity() * 4
+    stats.traverse_s += cost.seconds + t.elapsed().as_secs_f64();
+    stats.add_trace(&cost.counters, &clustering.clusters);
+    clustering.order.capacity() * 4
         + clustering.order.len() * (12 + 16)
-        + sorted.capacity() * size_of::<T>())
+        + std::mem::size_of_val(sorted)
 }
 
 /// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
@@ -124,7 +126,6 @@ pub fn render_pass(
 ) -> Result<Vec<PathSample>, TraceError> {
     let sc = StageContext {
         settings,
-        backend,
         bounds: facts.bounds,
         bvh_bytes: facts.bvh_bytes,
     };
@@ -155,21 +156,96 @@ pub fn render_pass(
     let mut shadow_value = vec![Vec3::ZERO; n];
     let mut has_shadow = vec![false; n];
     let mut occluded = vec![false; n];
+    let mut shadow_ids: Vec<u32> = Vec::new();
     let mut depth = 0u32;
     let mut peak_stage_bytes = 0usize;
-    while !active.is_empty() {
-        let d = stats.depth(depth);
-        // order + traverse
-        let stage_bytes = trace_stage(
-            &sc,
-            depth == 0,
-            &rays,
-            &active,
-            &mut hits,
-            &mut d.closest,
-            |c, out| backend.trace_closest(traversal, &rays, &c.order, &c.clusters, out),
-        )?;
+    let mut depth_rays = 0u64;
+    loop {
+        // order + traverse, as one batch: this depth's rays and the previous depth's shadow
+        // rays (they do not depend on each other), so a farm waits at one barrier per depth
+        let closest = if active.is_empty() {
+            Clustering::default()
+        } else {
+            order_stage(
+                &sc,
+                depth == 0,
+                &rays,
+                &active,
+                &mut stats.depth(depth).closest,
+            )
+        };
+        let shadows = match depth.checked_sub(1) {
+            Some(previous) if !shadow_ids.is_empty() => order_stage(
+                &sc,
+                false,
+                &shadow_rays,
+                &shadow_ids,
+                &mut stats.depth(previous).shadow,
+            ),
+            _ => Clustering::default(),
+        };
+        let mut sorted_hits = vec![Hit::MISS; closest.order.len()];
+        let mut sorted_occluded = vec![false; shadows.order.len()];
+        let (closest_cost, shadow_cost) = if active.is_empty() && shadow_ids.is_empty() {
+            Default::default()
+        } else {
+            backend.trace_batch(
+                traversal,
+                TraceSet {
+                    rays: &rays,
+                    order: &closest.order,
+                    clusters: &closest.clusters,
+                    out: &mut sorted_hits,
+                },
+                TraceSet {
+                    rays: &shadow_rays,
+                    order: &shadows.order,
+                    clusters: &shadows.clusters,
+                    out: &mut sorted_occluded,
+                },
+            )?
+        };
+        let split = backend.take_split();
+        let mut stage_bytes = 0;
+        if !active.is_empty() {
+            let d = &mut stats.depth(depth).closest;
+            stage_bytes += finish_stage(&closest, &sorted_hits, &mut hits, &closest_cost, d);
+            // A farm batch's time split is counted with its closest rays.
+            if let Some(split) = &split {
+                d.remote.get_or_insert_default().add(split);
+            }
+        }
+
+        // resolve the previous depth's shadow rays; that depth is done
+        if let Some(previous) = depth.checked_sub(1) {
+            if !shadow_ids.is_empty() {
+                let d = &mut stats.depth(previous).shadow;
+                stage_bytes +=
+                    finish_stage(&shadows, &sorted_occluded, &mut occluded, &shadow_cost, d);
+                if active.is_empty()
+                    && let Some(split) = &split
+                {
+                    d.remote.get_or_insert_default().add(split);
+                }
+                for &id in &shadow_ids {
+                    if !occluded[id as usize] {
+                        states[id as usize].radiance += shadow_value[id as usize];
+                    }
+                }
+            }
+            pass.observer.depth_done(&DepthDone {
+                pass: pass.index,
+                depth: previous,
+                rays: depth_rays,
+                shadow_rays: shadow_ids.len() as u64,
+                paths: n as u64,
+                max_depth: settings.max_depth,
+            });
+        }
         peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
+        if active.is_empty() {
+            break;
+        }
 
         // shade: every live path, in parallel, each touching only its own entries
         let t = Instant::now();
@@ -198,39 +274,12 @@ pub fn render_pass(
                     None => *alive = false,
                 }
             });
-        d.shade_s += t.elapsed().as_secs_f64();
+        stats.depth(depth).shade_s += t.elapsed().as_secs_f64();
 
-        // shadow: order, trace, resolve
-        let shadow_ids: Vec<u32> = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
-        if !shadow_ids.is_empty() {
-            let stage_bytes = trace_stage(
-                &sc,
-                false,
-                &shadow_rays,
-                &shadow_ids,
-                &mut occluded,
-                &mut d.shadow,
-                |c, out| {
-                    backend.trace_occluded(traversal, &shadow_rays, &c.order, &c.clusters, out)
-                },
-            )?;
-            peak_stage_bytes = peak_stage_bytes.max(stage_bytes);
-            for &id in &shadow_ids {
-                if !occluded[id as usize] {
-                    states[id as usize].radiance += shadow_value[id as usize];
-                }
-            }
-        }
-
-        // end: the paths that continue form the next depth
-        pass.observer.depth_done(&DepthDone {
-            pass: pass.index,
-            depth,
-            rays: active.len() as u64,
-            shadow_rays: shadow_ids.len() as u64,
-            paths: n as u64,
-            max_depth: settings.max_depth,
-        });
+        // end: the shadow rays wait for the next batch; the paths that continue form the
+        // next depth
+        shadow_ids = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
+        depth_rays = active.len() as u64;
         active.retain(|&id| alive[id as usize]);
         depth += 1;
     }
