@@ -727,10 +727,18 @@ impl Farm {
                 return;
             }
             let mut sent_any = false;
+            let mut skipped = None;
             for id in eligible {
                 let Some(task) = self.next_task_for(st, id) else {
                     continue;
                 };
+                if self.cfg.schedule == Schedule::Pull
+                    && straggles(st, &Projection::of(st, now), id, task)
+                {
+                    st.pending.push_front(task);
+                    skipped.get_or_insert(id);
+                    continue;
+                }
                 if self.send_task(st, id, task, now) {
                     sent_any = true;
                 } else {
@@ -738,6 +746,17 @@ impl Farm {
                 }
             }
             if !sent_any {
+                // With nothing in flight no result would dispatch again: the first skipped
+                // worker takes the task after all.
+                if let Some(id) = skipped
+                    && st.leases.is_empty()
+                    && let Some(task) = st.pending.pop_front()
+                {
+                    if self.send_task(st, id, task, now) {
+                        continue;
+                    }
+                    st.pending.push_front(task);
+                }
                 return;
             }
         }
@@ -799,7 +818,7 @@ impl Farm {
     /// later than this worker could (after its own leases, with a 25 % margin). The first
     /// valid result wins; the other lease is dropped.
     fn dispatch_backups(&self, st: &mut State, now: Instant) {
-        let (finish, free) = expected_finishes(st, now);
+        let p = Projection::of(st, now);
         let takers: Vec<u32> = st
             .workers
             .iter()
@@ -808,14 +827,14 @@ impl Farm {
             .collect();
         for id in takers {
             let mine = st.workers.get(&id).map_or(0.0, Worker::rate);
-            let my_free = free.get(&id).copied().unwrap_or(0.0);
+            let my_free = p.free(id);
             let mut best: Option<(usize, f64)> = None;
             for (lease, l) in &st.leases {
                 if l.worker == id || st.leases.values().filter(|o| o.task == l.task).count() > 1 {
                     continue;
                 }
                 let rays = st.tasks[l.task].spec.rays.len() as f64;
-                let theirs = finish.get(lease).copied().unwrap_or(f64::INFINITY);
+                let theirs = p.finish.get(lease).copied().unwrap_or(f64::INFINITY);
                 let gain = theirs - (my_free + 1.25 * rays / mine);
                 if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
                     best = Some((l.task, gain));
@@ -1035,39 +1054,86 @@ impl Farm {
     }
 }
 
-/// Seconds from `now` until each lease is expected to finish, and until each worker is
-/// expected to be free: a worker traces its leases `threads` at a time, in the order they
-/// were sent, at its measured per-thread rate (infinite for a worker with no measurement).
-fn expected_finishes(st: &State, now: Instant) -> (HashMap<u64, f64>, HashMap<u32, f64>) {
-    let mut finish = HashMap::new();
-    let mut free = HashMap::new();
-    for (&id, w) in &st.workers {
-        let rate = w.rate();
-        let mut mine: Vec<(&u64, &Lease)> =
-            st.leases.iter().filter(|(_, l)| l.worker == id).collect();
-        mine.sort_by_key(|(_, l)| l.sent);
-        let mut lanes = vec![0.0f64; w.stats.threads.max(1) as usize];
-        for (k, (lease, l)) in mine.into_iter().enumerate() {
-            let work = if rate > 0.0 {
-                st.tasks[l.task].spec.rays.len() as f64 / rate
-            } else {
-                f64::INFINITY
-            };
-            let lane = (0..lanes.len())
-                .min_by(|&a, &b| lanes[a].total_cmp(&lanes[b]))
-                .unwrap_or(0);
-            // The first `threads` leases are being traced since they were sent.
-            let started = if k < lanes.len() {
-                -(now - l.sent).as_secs_f64()
-            } else {
-                lanes[lane]
-            };
-            lanes[lane] = (started + work).max(0.0);
-            finish.insert(*lease, lanes[lane]);
+/// Where the workers stand, seconds from now: each worker's lanes (one per tracing thread)
+/// working through its leases in the order sent at its measured speed, and when each lease
+/// is expected to finish.
+struct Projection {
+    finish: HashMap<u64, f64>,
+    lanes: HashMap<u32, Vec<f64>>,
+}
+
+impl Projection {
+    fn of(st: &State, now: Instant) -> Projection {
+        let mut by_worker: HashMap<u32, Vec<(u64, &Lease)>> = HashMap::new();
+        for (&k, l) in &st.leases {
+            by_worker.entry(l.worker).or_default().push((k, l));
         }
-        free.insert(id, lanes.iter().copied().fold(f64::INFINITY, f64::min));
+        let mut finish = HashMap::new();
+        let mut lanes = HashMap::new();
+        for (&id, w) in &st.workers {
+            let rate = w.rate();
+            let mut mine = by_worker.remove(&id).unwrap_or_default();
+            mine.sort_by_key(|(_, l)| l.sent);
+            let mut ends = vec![0.0f64; w.stats.threads.max(1) as usize];
+            for (k, (lease, l)) in mine.into_iter().enumerate() {
+                let work = if rate > 0.0 {
+                    st.tasks[l.task].spec.rays.len() as f64 / rate
+                } else {
+                    f64::INFINITY
+                };
+                let lane = (0..ends.len())
+                    .min_by(|&a, &b| ends[a].total_cmp(&ends[b]))
+                    .unwrap_or(0);
+                // The first `threads` leases are being traced since they were sent.
+                let started = if k < ends.len() {
+                    -(now - l.sent).as_secs_f64()
+                } else {
+                    ends[lane]
+                };
+                ends[lane] = (started + work).max(0.0);
+                finish.insert(lease, ends[lane]);
+            }
+            lanes.insert(id, ends);
+        }
+        Projection { finish, lanes }
     }
-    (finish, free)
+
+    /// When worker `id` has a thread free.
+    fn free(&self, id: u32) -> f64 {
+        self.lanes
+            .get(&id)
+            .map_or(0.0, |l| l.iter().copied().fold(f64::INFINITY, f64::min))
+    }
+}
+
+/// Pull's tail rule: whether worker `id`, taking `task` now, would finish it later than the
+/// other ready workers would finish their leases and every queued task (this one included)
+/// at their measured speeds. At the end of a batch a slow worker then leaves the last tasks
+/// to faster ones instead of becoming the straggler the barrier waits for; early in a batch,
+/// with much queued, it takes its share.
+fn straggles(st: &State, p: &Projection, id: u32, task: usize) -> bool {
+    let rate = st.workers.get(&id).map_or(0.0, Worker::rate);
+    if rate <= 0.0 {
+        return false;
+    }
+    let rays = st.tasks[task].spec.rays.len() as f64;
+    let mine = p.free(id) + rays / rate;
+    let queued = rays
+        + st.pending
+            .iter()
+            .map(|&t| st.tasks[t].spec.rays.len() as f64)
+            .sum::<f64>();
+    let (mut work, mut speed) = (queued, 0.0);
+    for (&v, o) in &st.workers {
+        let r = o.rate();
+        if v == id || !o.eligible() || r <= 0.0 {
+            continue;
+        }
+        let lanes = p.lanes.get(&v).map_or(&[][..], Vec::as_slice);
+        work += lanes.iter().sum::<f64>() * r;
+        speed += r * lanes.len().max(1) as f64;
+    }
+    speed > 0.0 && mine > work / speed
 }
 
 /// Static schedule: each task to the ready worker with the fewest rays so far (tasks arrive
@@ -1118,5 +1184,84 @@ fn counters_from(c: pb::Counters) -> TraceCounters {
         node_tests: c.node_tests,
         tri_tests: c.tri_tests,
         node_fetches: c.node_fetches,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A ready worker with one credit that traced `rays_per_s` rays per busy second.
+    fn worker(rays_per_s: u64) -> Worker {
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        Worker {
+            last_result: None,
+            tx,
+            ready: true,
+            leaving: false,
+            credits: 1,
+            failures: 0,
+            stats: WorkerStats {
+                threads: 1,
+                rays: rays_per_s,
+                busy_s: 1.0,
+                ..WorkerStats::default()
+            },
+        }
+    }
+
+    fn task(rays: usize) -> Slot {
+        let ray = Ray {
+            origin: glam::Vec3::ZERO,
+            dir: glam::Vec3::X,
+            t_max: 1.0,
+        };
+        Slot {
+            spec: TaskSpec {
+                kind: Kind::Closest,
+                traversal: pb::Traversal::PerRay,
+                rays: Arc::new(vec![ray; rays]),
+                packed: Vec::new(),
+                cluster_sizes: vec![rays as u32],
+            },
+            attempt: 0,
+            output: None,
+            owner: None,
+        }
+    }
+
+    #[test]
+    fn a_slow_worker_leaves_a_batchs_last_task_to_a_faster_one_but_takes_its_share_early() {
+        let now = Instant::now();
+        let mut st = State::default();
+        st.workers.insert(0, worker(4_000_000));
+        st.workers.insert(1, worker(1_000_000));
+        // The last task of a batch, both workers free: 10 ms on the slow one, 2.5 on the fast.
+        st.tasks = vec![task(10_000)];
+        let p = Projection::of(&st, now);
+        assert!(straggles(&st, &p, 1, 0));
+        assert!(!straggles(&st, &p, 0, 0));
+        // Forty more queued: the fast one alone would need 100 ms, so the slow one takes.
+        st.tasks = (0..41).map(|_| task(10_000)).collect();
+        st.pending = (1..41).collect();
+        let p = Projection::of(&st, now);
+        assert!(!straggles(&st, &p, 1, 0));
+        // The last task again, the fast worker busy for 50 ms more: the slow one takes it.
+        st.tasks = vec![task(10_000), task(200_000)];
+        st.pending.clear();
+        st.leases.insert(
+            7,
+            Lease {
+                task: 1,
+                worker: 0,
+                deadline: now + Duration::from_secs(30),
+                sent: now,
+            },
+        );
+        let p = Projection::of(&st, now);
+        assert!(!straggles(&st, &p, 1, 0));
+        // A worker not measured yet is never held back.
+        st.workers.insert(2, worker(0));
+        assert!(!straggles(&st, &Projection::of(&st, now), 2, 0));
     }
 }
