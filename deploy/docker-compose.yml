@@ -77,18 +77,24 @@ services:
   worker:
     <<: *worker
 
-  # The heterogeneous profile: three unequal compute modules.
+  # The heterogeneous profile: three unequal compute modules, CPU quotas of 1.0, 0.5 and
+  # 0.25 CPUs (as `cpus:` would give) over a CFS period of CPU_PERIOD_US microseconds
+  # (Docker's default, 100 ms, unless set: a shorter period makes a quarter CPU a steadily
+  # slow processor instead of a full one that stops for 75 ms in every 100).
   worker-full:
     <<: *worker
-    cpus: 1.0
+    cpu_period: ${CPU_PERIOD_US:-100000}us
+    cpu_quota: ${CPU_QUOTA_FULL_US:-100000}us
     profiles: [hetero]
   worker-half:
     <<: *worker
-    cpus: 0.5
+    cpu_period: ${CPU_PERIOD_US:-100000}us
+    cpu_quota: ${CPU_QUOTA_HALF_US:-50000}us
     profiles: [hetero]
   worker-quarter:
     <<: *worker
-    cpus: 0.25
+    cpu_period: ${CPU_PERIOD_US:-100000}us
+    cpu_quota: ${CPU_QUOTA_QUARTER_US:-25000}us
     profiles: [hetero]
 
 networks:

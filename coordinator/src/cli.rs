@@ -108,9 +108,15 @@ pub struct RenderArgs {
     #[arg(long, value_enum, default_value_t = ClusterPolicy::Auto)]
     #[serde(skip)]
     pub cluster_policy: ClusterPolicy,
-    /// Most paths in flight per pass (bounds memory; never changes the image).
+    /// Most paths in flight, over all passes in flight (bounds memory; never changes the
+    /// image).
     #[arg(long, default_value_t = 1 << 20)]
     pub paths_in_flight: usize,
+    /// Passes rendered at once, sharing the paths in flight: while one waits at a depth's
+    /// barrier for the farm's last results, the others' rays keep the workers busy. Default
+    /// 2 on a farm, 1 in process. Never changes the image.
+    #[arg(long)]
+    pub passes_in_flight: Option<usize>,
     /// How direct light is estimated: mis (light and BSDF sampling, power heuristic), nee
     /// (light sampling only) or bsdf (BSDF sampling only). All are unbiased: the images
     /// agree within noise.
@@ -430,6 +436,11 @@ impl RenderArgs {
             background: self.background.0,
             cluster: self.cluster.params(),
             max_paths_in_flight: self.paths_in_flight,
+            passes_in_flight: self.passes_in_flight.unwrap_or(if self.farm.enabled() {
+                2
+            } else {
+                1
+            }),
             traversal: self.traversal.0,
             cluster_policy: self.cluster_policy,
             light_sampling: self.light_sampling,
@@ -626,7 +637,20 @@ fn render_command(args: &RenderArgs) -> Result<()> {
             .with_context(|| format!("cannot write output {}", path.display()))?;
     }
     let mut farm_job = args.farm.enabled().then(|| args.farm.job()).transpose()?;
-    let pool = thread_pool(args.threads)?;
+    // Each pass in flight holds a pool thread while it waits for the farm: by default the
+    // pool has a thread for each.
+    let threads = args.threads.or_else(|| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        (settings.passes_in_flight > cores).then_some(settings.passes_in_flight)
+    });
+    if threads.is_some_and(|t| t < settings.passes_in_flight) {
+        tracing::warn!(
+            "{} passes in flight on {} threads: some will run one after another",
+            settings.passes_in_flight,
+            threads.unwrap_or(1)
+        );
+    }
+    let pool = thread_pool(threads)?;
     let start = Instant::now();
     let limits = LoadLimits {
         max_file_bytes: args.max_buffer_bytes,

@@ -132,7 +132,7 @@ pub struct Totals {
     pub rays_per_s: f64,
     /// Passes (bounded batches of paths).
     pub passes: u64,
-    /// Most paths in flight in one pass.
+    /// Most paths in flight at once (over the passes in flight).
     pub paths_in_flight: u64,
     /// Bytes of the pass buffers per path in flight (path state, rays, hits, shadow rays,
     /// cluster order), measured from the buffers' capacities.
@@ -171,7 +171,49 @@ pub struct RenderStats {
     pub farm: Option<crate::farm::FarmStats>,
 }
 
+impl RayStats {
+    /// Adds another pass's entry for the same depth and kind.
+    pub fn absorb(&mut self, o: RayStats) {
+        self.rays += o.rays;
+        self.clusters += o.clusters;
+        for (b, &c) in o.cluster_sizes.counts.iter().enumerate() {
+            if self.cluster_sizes.counts.len() <= b {
+                self.cluster_sizes.counts.resize(b + 1, 0);
+            }
+            self.cluster_sizes.counts[b] += c;
+        }
+        self.node_tests += o.node_tests;
+        self.tri_tests += o.tri_tests;
+        self.node_fetches += o.node_fetches;
+        self.cluster_s += o.cluster_s;
+        self.traverse_s += o.traverse_s;
+        self.sorted.extend(o.sorted);
+        self.cluster_params.extend(o.cluster_params);
+        if let Some(r) = o.remote {
+            self.remote.get_or_insert_default().add(&r);
+        }
+    }
+}
+
 impl RenderStats {
+    /// Adds the statistics of one pass (rendered with its own, as passes in flight are):
+    /// per-depth counters and stage seconds (summed: with passes in flight they overlap in
+    /// time), shading work and the buffers' bytes per path.
+    pub fn absorb(&mut self, pass: RenderStats) {
+        for d in pass.depths {
+            let mine = self.depth(d.depth);
+            mine.closest.absorb(d.closest);
+            mine.shadow.absorb(d.shadow);
+            mine.generate_s += d.generate_s;
+            mine.shade_s += d.shade_s;
+        }
+        self.totals.work.add(&pass.totals.work);
+        self.totals.bytes_per_path_in_flight = self
+            .totals
+            .bytes_per_path_in_flight
+            .max(pass.totals.bytes_per_path_in_flight);
+    }
+
     /// The entry of `depth`, created on first use.
     pub fn depth(&mut self, depth: u32) -> &mut DepthStats {
         while self.depths.len() <= depth as usize {

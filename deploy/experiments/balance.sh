@@ -26,6 +26,11 @@ fi
 export CLUSTRACE_TOKEN=balance-$$ OUT=$work MIN_WORKERS=3
 export WIDTH=${WIDTH:-256} HEIGHT=${HEIGHT:-256} SPP=${SPP:-32}
 export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-1048576}
+# The CFS period of the CPU quotas (microseconds; Docker's default 100 ms): the quotas stay
+# 1.0, 0.5 and 0.25 of it.
+export CPU_PERIOD_US=${CPU_PERIOD_US:-100000}
+export CPU_QUOTA_FULL_US=$CPU_PERIOD_US CPU_QUOTA_HALF_US=$((CPU_PERIOD_US / 2))
+export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US / 4))
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
@@ -34,7 +39,7 @@ for schedule in pull static; do
     SCHEDULE=$schedule STATS=$schedule.json OUTPUT=$schedule.exr \
         compose up -d --scale worker=0 >"$work/$schedule.log" 2>&1
     for service in worker-full worker-half worker-quarter; do
-        echo "$service $(docker inspect -f '{{.Config.Hostname}} {{.HostConfig.NanoCpus}}' \
+        echo "$service $(docker inspect -f '{{.Config.Hostname}} {{.HostConfig.CpuQuota}} {{.HostConfig.CpuPeriod}}' \
             "${project}_${service}_1")" >>"$work/$schedule.cpus"
     done
     code=$(timeout 900 docker wait "${project}_coordinator_1")
@@ -49,4 +54,5 @@ cmp "$work/pull.exr" "$work/static.exr" || {
     echo "balance: the schedules gave different images (kept in $results/raw)" >&2
     exit 1
 }
-python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE"
+python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE" \
+    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US deploy/experiments/balance.sh"

@@ -2,9 +2,9 @@
 
 For each schedule: the makespan (the coordinator's render seconds), the ideal makespan of a
 split in exact proportion to each worker's measured speed (the render time outside the
-trace waits, plus all rays over the sum of the workers' rays per busy second), and per
-worker its CPU quota and share, its share of the rays, its busy time and its idle time at
-the ends of batches (the per-depth barrier's straggler cost).
+time no batch waited, plus all rays over the sum of the workers' rays per busy second), and per
+worker its CPU quota and share, its share of the rays, its busy time and its idle time
+while batches waited (the per-depth barrier's straggler cost).
 """
 
 import json
@@ -18,8 +18,8 @@ def load(work: Path, schedule: str) -> dict:
     cpus = {}
     for line in (work / f"{schedule}.cpus").read_text().split("\n"):
         if line.strip():
-            service, host, nano = line.split()
-            cpus[host] = (service, int(nano) / 1e9)
+            service, host, quota, period = line.split()
+            cpus[host] = (service, int(quota) / int(period))
     farm, totals = stats["farm"], stats["totals"]
     # A worker may appear more than once (a reconnect): one row per name, summed.
     merged = {}
@@ -32,7 +32,9 @@ def load(work: Path, schedule: str) -> dict:
     workers = [w for w in merged.values() if w["tasks"] > 0 or w["name"] in cpus]
     rays = sum(w["rays"] for w in workers)
     speed = sum(w["rays"] / w["busy_s"] for w in workers if w["busy_s"] > 0)
-    ideal = totals["render_s"] - farm["totals"]["wait_s"] + rays / speed
+    # The time no batch waited (wall time: with passes in flight the batches' waits overlap).
+    waited = farm["totals"].get("batch_wall_s", farm["totals"]["wait_s"])
+    ideal = totals["render_s"] - waited + rays / speed
     total_cpu = sum(c for _, c in cpus.values())
     rows = []
     for w in sorted(workers, key=lambda w: -cpus.get(w["name"], ("", 0))[1]):
@@ -62,7 +64,7 @@ def main() -> None:
     runs = [load(work, s) for s in ("pull", "static")]
     report = {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
-        "command": "deploy/experiments/balance.sh",
+        "command": sys.argv[4] if len(sys.argv) > 4 else "deploy/experiments/balance.sh",
         "scene": sys.argv[3] if len(sys.argv) > 3 else "",
         "runs": runs,
     }

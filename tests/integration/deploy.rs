@@ -457,9 +457,19 @@ fn the_manifests_use_the_flags_ports_and_secrets_the_binaries_have() {
         assert!(!s["environment"]["CLUSTRACE_TOKEN"].is_null(), "{name}");
         assert!(unknown_flags(&strings(&s["healthcheck"]["test"]), &worker_help).is_empty());
     }
+    // CPU quotas as `${VAR:-DEFAULT}us` microseconds: 1.0, 0.5 and 0.25 of the period.
+    let micros = |v: &serde_yaml::Value| -> f64 {
+        let text = v.as_str().expect("a ${VAR:-N}us string");
+        let n = text
+            .split(":-")
+            .nth(1)
+            .and_then(|t| t.strip_suffix("}us"))
+            .expect("a default in microseconds");
+        n.parse().expect("a number")
+    };
     let cpus: Vec<f64> = ["worker-full", "worker-half", "worker-quarter"]
         .iter()
-        .map(|n| services[*n]["cpus"].as_f64().expect("cpus"))
+        .map(|n| micros(&services[*n]["cpu_quota"]) / micros(&services[*n]["cpu_period"]))
         .collect();
     assert_eq!(cpus, vec![1.0, 0.5, 0.25]);
     assert!(cargs.contains(&"0.0.0.0:7878".to_string()));

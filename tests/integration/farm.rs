@@ -324,6 +324,39 @@ fn a_depths_rays_and_the_previous_depths_shadow_rays_share_one_batch() {
 }
 
 #[test]
+fn passes_in_flight_share_the_farm_and_change_no_pixel() {
+    let dir = Dir::new("passes");
+    let want = reference(&dir, LONG);
+    for passes in ["1", "2", "3"] {
+        let out = dir.path(&format!("farm-{passes}.exr"));
+        let stats = dir.path(&format!("farm-{passes}.json"));
+        let stats_arg = stats.to_str().expect("utf-8");
+        let mut p = Proc::spawn(&mut render_cmd(
+            &out,
+            LONG,
+            &[
+                "--workers",
+                "2",
+                "--worker-threads",
+                "1",
+                "--passes-in-flight",
+                passes,
+                "--stats-json",
+                stats_arg,
+            ],
+        ));
+        assert_same_image(&mut p, &out, &want);
+        let farm = farm_stats(&stats);
+        // Each pass in flight has a batch waiting at once with the others'.
+        assert_eq!(
+            farm["totals"]["max_batches_in_flight"].as_u64(),
+            passes.parse().ok(),
+            "{farm}"
+        );
+    }
+}
+
+#[test]
 fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
     let dir = Dir::new("remote");
     let want = reference(&dir, SMALL);

@@ -56,21 +56,26 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         order: KeyOrder::Origin,
     };
     let all = base.max_paths_in_flight;
+    // (mode, threads, paths in flight, passes in flight, keys, traversal)
     let variants = [
-        (Mode::Classic, 2, all, base.cluster, Traversal::PerRay),
-        (Mode::Wavefront, 1, all, base.cluster, Traversal::PerRay),
-        (Mode::Wavefront, 2, 1000, base.cluster, Traversal::PerRay),
-        (Mode::Clustered, 1, all, base.cluster, Traversal::PerRay),
-        (Mode::Clustered, 2, all, base.cluster, Traversal::PerRay),
-        (Mode::Clustered, 2, 777, coarse, Traversal::PerRay),
-        (Mode::Clustered, 1, all, base.cluster, Traversal::Stream),
-        (Mode::Clustered, 2, 777, coarse, Traversal::Stream),
-        (Mode::Clustered, 2, all, big, Traversal::Stream),
+        (Mode::Classic, 2, all, 1, base.cluster, Traversal::PerRay),
+        (Mode::Wavefront, 1, all, 1, base.cluster, Traversal::PerRay),
+        (Mode::Wavefront, 2, 1000, 1, base.cluster, Traversal::PerRay),
+        (Mode::Wavefront, 2, 1000, 3, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 1, all, 1, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 2, all, 1, base.cluster, Traversal::PerRay),
+        (Mode::Clustered, 2, 777, 1, coarse, Traversal::PerRay),
+        (Mode::Clustered, 1, all, 1, base.cluster, Traversal::Stream),
+        (Mode::Clustered, 2, 777, 1, coarse, Traversal::Stream),
+        (Mode::Clustered, 2, 1554, 2, coarse, Traversal::Stream),
+        (Mode::Clustered, 1, 1554, 2, coarse, Traversal::Stream),
+        (Mode::Clustered, 2, all, 1, big, Traversal::Stream),
     ];
-    for (mode, threads, paths, cluster, traversal) in variants {
+    for (mode, threads, paths, passes, cluster, traversal) in variants {
         let s = RenderSettings {
             mode,
             max_paths_in_flight: paths,
+            passes_in_flight: passes,
             cluster,
             traversal,
             cluster_policy: ClusterPolicy::Always,
@@ -80,7 +85,7 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
         assert_eq!(
             bits(&film),
             reference_bits,
-            "{mode:?} ({traversal:?}) with {threads} threads, {paths} paths per pass differs from classic"
+            "{mode:?} ({traversal:?}) with {threads} threads, {paths} paths in {passes} passes in flight differs from classic"
         );
         assert!(stats.totals.rays > 0);
         if mode == Mode::Clustered {

@@ -232,8 +232,8 @@ pub struct WorkerStats {
     pub scene_bytes_fetched: u64,
     /// Seconds from the job's start to its ready message.
     pub ready_at_s: f64,
-    /// Seconds it sat idle at the ends of batches, from its last result of a batch to the
-    /// batch's end (the straggler cost of the per-depth barrier).
+    /// Seconds it held no task while a batch waited: the straggler cost of the per-depth
+    /// barrier (the others' last tasks), plus any gap before its first task of a batch.
     pub barrier_idle_s: f64,
     /// Whether it was blocklisted.
     pub blocklisted: bool,
@@ -274,8 +274,13 @@ pub struct FarmTotals {
     pub encode_s: f64,
     /// Seconds it spent checking and decoding results.
     pub check_s: f64,
-    /// Seconds the render thread waited for batches.
+    /// Seconds the render waited for batches, summed over batches (with passes in flight
+    /// their waits overlap: see `batch_wall_s`).
     pub wait_s: f64,
+    /// Seconds during which at least one batch waited (wall time).
+    pub batch_wall_s: f64,
+    /// Most batches waiting at once (passes in flight).
+    pub max_batches_in_flight: u64,
     /// Backup leases given for straggling tasks (pull schedule).
     pub backups: u64,
     /// Largest task in rays chosen for the last batch.
@@ -292,8 +297,8 @@ pub struct FarmStats {
 }
 
 struct Worker {
-    /// When its last accepted result of the current batch arrived.
-    last_result: Option<Instant>,
+    /// Since when it has held no lease while a batch waited.
+    idle_since: Option<Instant>,
     tx: UnboundedSender<Result<pb::CoordinatorMessage, tonic::Status>>,
     ready: bool,
     leaving: bool,
@@ -318,6 +323,8 @@ impl Worker {
 }
 
 struct Slot {
+    /// The batch it belongs to.
+    batch: u64,
     spec: TaskSpec,
     attempt: u32,
     output: Option<TaskOutput>,
@@ -337,11 +344,17 @@ struct State {
     workers: BTreeMap<u32, Worker>,
     departed: Vec<WorkerStats>,
     next_worker: u32,
-    tasks: Vec<Slot>,
+    /// The tasks of every batch in flight, by task id (ids count up over the job).
+    tasks: HashMap<usize, Slot>,
+    next_task: usize,
     pending: VecDeque<usize>,
+    /// The batches in flight (several when passes overlap): tasks without a result yet.
+    batches: HashMap<u64, usize>,
+    next_batch: u64,
+    /// Since when at least one batch has been waiting.
+    waiting_since: Option<Instant>,
     leases: HashMap<u64, Lease>,
     next_lease: u64,
-    done: usize,
     totals: FarmTotals,
     /// Rays and seconds of accepted tasks: the per-thread trace rate.
     traced: (u64, f64),
@@ -436,7 +449,7 @@ impl Farm {
         st.workers.insert(
             id,
             Worker {
-                last_result: None,
+                idle_since: None,
                 tx,
                 ready: false,
                 leaving: false,
@@ -539,7 +552,7 @@ impl Farm {
             }
             match st.leases.get(&result.lease) {
                 Some(l) if l.worker == id => {
-                    let spec = &st.tasks[l.task].spec;
+                    let spec = &st.tasks[&l.task].spec;
                     Some((spec.kind, spec.rays.clone()))
                 }
                 _ => None,
@@ -561,26 +574,30 @@ impl Farm {
         match (lease, checked) {
             (Some(lease), Some((Ok(outcome), check_s))) => {
                 let counters = result.counters.map(counters_from).unwrap_or_default();
-                let rays = st.tasks[lease.task].spec.rays.len() as u64;
+                let rays = st.tasks[&lease.task].spec.rays.len() as u64;
                 st.totals.check_s += check_s;
                 st.totals.rays += rays;
                 st.traced.0 += rays;
                 st.traced.1 += result.trace_s.max(0.0);
                 if let Some(w) = st.workers.get_mut(&id) {
-                    w.last_result = Some(Instant::now());
                     w.stats.tasks += 1;
                     w.stats.rays += rays;
                     w.stats.busy_s += result.trace_s.max(0.0);
                 }
                 // A backup lease of the same task (or its original) is now dead.
                 st.leases.retain(|_, l| l.task != lease.task);
-                st.tasks[lease.task].output = Some(TaskOutput {
-                    outcome,
-                    counters,
-                    trace_s: result.trace_s.max(0.0),
-                    check_s,
-                });
-                st.done += 1;
+                if let Some(slot) = st.tasks.get_mut(&lease.task) {
+                    slot.output = Some(TaskOutput {
+                        outcome,
+                        counters,
+                        trace_s: result.trace_s.max(0.0),
+                        check_s,
+                    });
+                    let batch = slot.batch;
+                    if let Some(left) = st.batches.get_mut(&batch) {
+                        *left -= 1;
+                    }
+                }
                 self.changed.notify_all();
             }
             (Some(lease), Some((Err(why), _))) => {
@@ -674,7 +691,7 @@ impl Farm {
             }
             // Static schedule: a worker that lets a lease expire gives up its share of the
             // batch to whoever is free.
-            for slot in st.tasks.iter_mut().filter(|t| t.owner == Some(l.worker)) {
+            for slot in st.tasks.values_mut().filter(|t| t.owner == Some(l.worker)) {
                 slot.owner = None;
             }
             requeue(&mut st, l.task);
@@ -713,9 +730,15 @@ impl Farm {
         self.changed.notify_all();
     }
 
-    /// Sends queued tasks to workers with credits, one at a time round the workers.
+    /// Sends queued tasks to workers with credits, one at a time round the workers; then
+    /// brings the workers' idle clocks up to date.
     fn dispatch(&self, st: &mut State) {
         let now = Instant::now();
+        self.dispatch_queued(st, now);
+        settle_idle(st, now);
+    }
+
+    fn dispatch_queued(&self, st: &mut State, now: Instant) {
         while !st.pending.is_empty() {
             let eligible: Vec<u32> = st
                 .workers
@@ -769,7 +792,7 @@ impl Farm {
     fn send_task(&self, st: &mut State, id: u32, task: usize, now: Instant) -> bool {
         let lease = st.next_lease;
         st.next_lease += 1;
-        let slot = &st.tasks[task];
+        let slot = &st.tasks[&task];
         let msg = pb::Task {
             lease,
             attempt: slot.attempt,
@@ -833,7 +856,7 @@ impl Farm {
                 if l.worker == id || st.leases.values().filter(|o| o.task == l.task).count() > 1 {
                     continue;
                 }
-                let rays = st.tasks[l.task].spec.rays.len() as f64;
+                let rays = st.tasks[&l.task].spec.rays.len() as f64;
                 let theirs = p.finish.get(lease).copied().unwrap_or(f64::INFINITY);
                 let gain = theirs - (my_free + 1.25 * rays / mine);
                 if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
@@ -841,7 +864,9 @@ impl Farm {
                 }
             }
             if let Some((task, _)) = best {
-                st.tasks[task].attempt += 1;
+                if let Some(slot) = st.tasks.get_mut(&task) {
+                    slot.attempt += 1;
+                }
                 if self.send_task(st, id, task, now) {
                     st.totals.backups += 1;
                 }
@@ -863,7 +888,7 @@ impl Farm {
                             || (w.credits == 0 && !st.leases.values().any(|l| l.worker == o))
                     })
                 };
-                let pos = st.pending.iter().position(|&t| match st.tasks[t].owner {
+                let pos = st.pending.iter().position(|&t| match st.tasks[&t].owner {
                     Some(o) if o == id => true,
                     Some(o) => stuck(o),
                     None => true,
@@ -929,40 +954,48 @@ impl Farm {
     }
 
     /// Runs one batch to completion: every task gets exactly one accepted result, returned
-    /// in task order.
+    /// in task order. Several batches may run at once (passes in flight, one per thread):
+    /// their tasks share the queue, the older batch's first.
     pub fn run_batch(&self, tasks: Vec<TaskSpec>) -> Result<Vec<TaskOutput>, TraceError> {
         let n = tasks.len();
         let start = Instant::now();
         let mut st = self.lock();
+        if st.batches.is_empty() {
+            st.waiting_since = Some(start);
+        }
+        let batch = st.next_batch;
+        st.next_batch += 1;
         st.totals.batches += 1;
         st.totals.tasks += n as u64;
-        st.tasks = tasks
-            .into_iter()
-            .map(|spec| Slot {
+        let first = st.next_task;
+        st.next_task += n;
+        let ids: Vec<usize> = (first..first + n).collect();
+        for (id, spec) in ids.iter().zip(tasks) {
+            let slot = Slot {
+                batch,
                 spec,
                 attempt: 0,
                 output: None,
                 owner: None,
-            })
-            .collect();
+            };
+            st.tasks.insert(*id, slot);
+        }
+        st.batches.insert(batch, n);
+        st.totals.max_batches_in_flight =
+            st.totals.max_batches_in_flight.max(st.batches.len() as u64);
         if self.cfg.schedule == Schedule::Static {
-            assign_equal_shares(&mut st);
+            assign_equal_shares(&mut st, &ids);
         }
-        for w in st.workers.values_mut() {
-            w.last_result = None;
-        }
-        st.pending = (0..n).collect();
-        st.leases.clear();
-        st.done = 0;
+        st.pending.extend(ids.iter().copied());
         self.dispatch(&mut st);
         let mut idle_since: Option<Instant> = None;
         let mut last_log = Instant::now();
-        loop {
-            if st.done == n {
-                break;
+        let outcome = loop {
+            if st.batches.get(&batch) == Some(&0) {
+                break Ok(());
             }
             if let Some(why) = &st.aborted {
-                return Err(TraceError(why.clone()));
+                break Err(TraceError(why.clone()));
             }
             let eligible = st.workers.values().any(Worker::eligible);
             let working = !st.leases.is_empty();
@@ -978,9 +1011,7 @@ impl Farm {
                     st.workers.values().filter(|w| w.leaving).count()
                 );
                 if since.elapsed() >= self.cfg.worker_timeout {
-                    st.tasks.clear();
-                    st.pending.clear();
-                    return Err(TraceError(format!(
+                    break Err(TraceError(format!(
                         "{why}, for {:?} (--worker-timeout)",
                         self.cfg.worker_timeout
                     )));
@@ -991,20 +1022,27 @@ impl Farm {
                 }
             }
             st = self.wait(st, 200);
+        };
+        // The batch leaves the farm, finished or not.
+        st.batches.remove(&batch);
+        let mine = first..first + n;
+        st.pending.retain(|t| !mine.contains(t));
+        st.leases.retain(|_, l| !mine.contains(&l.task));
+        let slots: Vec<Slot> = ids.iter().filter_map(|t| st.tasks.remove(t)).collect();
+        let now = Instant::now();
+        if st.batches.is_empty()
+            && let Some(since) = st.waiting_since.take()
+        {
+            st.totals.batch_wall_s += (now - since).as_secs_f64();
         }
-        let end = Instant::now();
-        let batch_start = start;
-        for w in st.workers.values_mut().filter(|w| w.eligible()) {
-            let last = w.last_result.unwrap_or(batch_start).max(batch_start);
-            w.stats.barrier_idle_s += (end - last).as_secs_f64();
-        }
-        let outputs = std::mem::take(&mut st.tasks)
+        settle_idle(&mut st, now);
+        st.totals.wait_s += start.elapsed().as_secs_f64();
+        outcome?;
+        slots
             .into_iter()
             .map(|s| s.output)
             .collect::<Option<Vec<_>>>()
-            .ok_or_else(|| TraceError("a task finished without a result".into()));
-        st.totals.wait_s += start.elapsed().as_secs_f64();
-        outputs
+            .ok_or_else(|| TraceError("a task finished without a result".into()))
     }
 
     /// Adds coordinator-side packing time to the totals.
@@ -1077,7 +1115,7 @@ impl Projection {
             let mut ends = vec![0.0f64; w.stats.threads.max(1) as usize];
             for (k, (lease, l)) in mine.into_iter().enumerate() {
                 let work = if rate > 0.0 {
-                    st.tasks[l.task].spec.rays.len() as f64 / rate
+                    st.tasks[&l.task].spec.rays.len() as f64 / rate
                 } else {
                     f64::INFINITY
                 };
@@ -1116,12 +1154,12 @@ fn straggles(st: &State, p: &Projection, id: u32, task: usize) -> bool {
     if rate <= 0.0 {
         return false;
     }
-    let rays = st.tasks[task].spec.rays.len() as f64;
+    let rays = st.tasks[&task].spec.rays.len() as f64;
     let mine = p.free(id) + rays / rate;
     let queued = rays
         + st.pending
             .iter()
-            .map(|&t| st.tasks[t].spec.rays.len() as f64)
+            .map(|&t| st.tasks[&t].spec.rays.len() as f64)
             .sum::<f64>();
     let (mut work, mut speed) = (queued, 0.0);
     for (&v, o) in &st.workers {
@@ -1136,9 +1174,26 @@ fn straggles(st: &State, p: &Projection, id: u32, task: usize) -> bool {
     speed > 0.0 && mine > work / speed
 }
 
+/// Starts or stops each worker's idle clock: idle is holding no lease while a batch waits
+/// (the straggler cost of the per-depth barrier, and any gap before a batch's first task).
+fn settle_idle(st: &mut State, now: Instant) {
+    let mut holding: HashMap<u32, usize> = HashMap::new();
+    for l in st.leases.values() {
+        *holding.entry(l.worker).or_default() += 1;
+    }
+    let waiting = !st.batches.is_empty();
+    for (id, w) in &mut st.workers {
+        if waiting && w.eligible() && !holding.contains_key(id) {
+            w.idle_since.get_or_insert(now);
+        } else if let Some(since) = w.idle_since.take() {
+            w.stats.barrier_idle_s += (now - since).as_secs_f64();
+        }
+    }
+}
+
 /// Static schedule: each task to the ready worker with the fewest rays so far (tasks arrive
 /// largest first, so the shares come out equal to within the smallest task).
-fn assign_equal_shares(st: &mut State) {
+fn assign_equal_shares(st: &mut State, batch: &[usize]) {
     let ids: Vec<u32> = st
         .workers
         .iter()
@@ -1149,7 +1204,10 @@ fn assign_equal_shares(st: &mut State) {
         return;
     }
     let mut load = vec![0usize; ids.len()];
-    for slot in &mut st.tasks {
+    for t in batch {
+        let Some(slot) = st.tasks.get_mut(t) else {
+            continue;
+        };
         let k = (0..ids.len()).min_by_key(|&k| load[k]).unwrap_or(0);
         load[k] += slot.spec.rays.len();
         slot.owner = Some(ids[k]);
@@ -1161,7 +1219,7 @@ fn requeue(st: &mut State, task: usize) {
     if st.leases.values().any(|l| l.task == task) {
         return;
     }
-    if let Some(slot) = st.tasks.get_mut(task)
+    if let Some(slot) = st.tasks.get_mut(&task)
         && slot.output.is_none()
     {
         slot.attempt += 1;
@@ -1195,7 +1253,7 @@ mod tests {
     fn worker(rays_per_s: u64) -> Worker {
         let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
         Worker {
-            last_result: None,
+            idle_since: None,
             tx,
             ready: true,
             leaving: false,
@@ -1217,6 +1275,7 @@ mod tests {
             t_max: 1.0,
         };
         Slot {
+            batch: 0,
             spec: TaskSpec {
                 kind: Kind::Closest,
                 traversal: pb::Traversal::PerRay,
@@ -1237,17 +1296,17 @@ mod tests {
         st.workers.insert(0, worker(4_000_000));
         st.workers.insert(1, worker(1_000_000));
         // The last task of a batch, both workers free: 10 ms on the slow one, 2.5 on the fast.
-        st.tasks = vec![task(10_000)];
+        st.tasks = HashMap::from([(0, task(10_000))]);
         let p = Projection::of(&st, now);
         assert!(straggles(&st, &p, 1, 0));
         assert!(!straggles(&st, &p, 0, 0));
         // Forty more queued: the fast one alone would need 100 ms, so the slow one takes.
-        st.tasks = (0..41).map(|_| task(10_000)).collect();
+        st.tasks = (0..41).map(|t| (t, task(10_000))).collect();
         st.pending = (1..41).collect();
         let p = Projection::of(&st, now);
         assert!(!straggles(&st, &p, 1, 0));
         // The last task again, the fast worker busy for 50 ms more: the slow one takes it.
-        st.tasks = vec![task(10_000), task(200_000)];
+        st.tasks = HashMap::from([(0, task(10_000)), (1, task(200_000))]);
         st.pending.clear();
         st.leases.insert(
             7,

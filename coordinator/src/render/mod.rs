@@ -86,8 +86,12 @@ pub struct RenderSettings {
     pub cluster_policy: ClusterPolicy,
     /// Work-unit size of unclustered wavefront tracing.
     pub chunk_size: u32,
-    /// Most paths in flight in one pass.
+    /// Most paths in flight, over all passes in flight.
     pub max_paths_in_flight: usize,
+    /// Passes rendered at once, each with its share of the paths in flight, on threads of
+    /// the current pool: while one waits at a depth's barrier, the others' rays keep a farm
+    /// busy. Passes are added to the film in order, so the image never changes.
+    pub passes_in_flight: usize,
     /// How direct light is estimated.
     pub light_sampling: LightSampling,
     /// Do the work the skips avoid (`--no-skip`): a dark scene is traced, shadow rays toward
@@ -116,6 +120,7 @@ impl Default for RenderSettings {
             cluster_policy: ClusterPolicy::Auto,
             chunk_size: 256,
             max_paths_in_flight: 1 << 20,
+            passes_in_flight: 1,
             light_sampling: LightSampling::Mis,
             no_skip: false,
             adaptive: None,
@@ -262,6 +267,12 @@ impl RenderSettings {
         if self.max_paths_in_flight == 0 {
             return bad("paths in flight must be at least 1".into());
         }
+        if self.passes_in_flight == 0 || self.passes_in_flight > 64 {
+            return bad(format!(
+                "passes in flight must be 1 to 64, not {}",
+                self.passes_in_flight
+            ));
+        }
         Ok(())
     }
 
@@ -396,43 +407,52 @@ pub fn render_from(
             no_skip: settings.no_skip,
         };
         let round = active.len() as u64 * u64::from(at.count);
+        // Passes in flight share the paths in flight.
+        let per_pass = (settings.max_paths_in_flight / settings.passes_in_flight).max(1) as u64;
         while at.first < round {
-            let n = (round - at.first).min(settings.max_paths_in_flight as u64);
-            let range = at.first..at.first + n;
-            let pass = Pass {
-                index: at.passes,
-                observer,
-            };
-            let samples = render_pass(&ctx, settings, prepared, backend, range, pass, &mut stats)?;
-            for s in samples {
-                if s.radiance.is_finite() {
-                    film.add(s.pixel, s.radiance, s.alpha);
-                } else {
-                    stats.totals.nonfinite_samples += 1;
-                    film.add(s.pixel, Vec3::ZERO, s.alpha);
-                }
-                film.add_first_hit(s.pixel, &s.first);
+            let mut ranges = Vec::new();
+            let mut first = at.first;
+            while ranges.len() < settings.passes_in_flight && first < round {
+                let n = (round - first).min(per_pass);
+                ranges.push(first..first + n);
+                first += n;
             }
-            stats.totals.passes += 1;
-            stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(n);
-            at.first += n;
-            at.done += n;
-            at.passes += 1;
-            let rays = stats
-                .depths
-                .iter()
-                .map(|d| d.closest.rays + d.shadow.rays)
-                .sum();
-            let report = PassDone {
-                pass: at.passes - 1,
-                done: at.done,
-                total,
-                resumed_at: stats.totals.resumed_at_paths,
-                rays,
-                elapsed_s: start.elapsed().as_secs_f64(),
-                stats: &stats,
-            };
-            observer.pass_done(&report, &film, &at);
+            let in_flight: u64 = ranges.iter().map(|r| r.end - r.start).sum();
+            stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(in_flight);
+            let rendered = render_passes(&ctx, settings, prepared, backend, &ranges, &at, observer);
+            for (range, result) in ranges.into_iter().zip(rendered) {
+                let (samples, pass_stats) = result?;
+                stats.absorb(pass_stats);
+                let n = range.end - range.start;
+                for s in samples {
+                    if s.radiance.is_finite() {
+                        film.add(s.pixel, s.radiance, s.alpha);
+                    } else {
+                        stats.totals.nonfinite_samples += 1;
+                        film.add(s.pixel, Vec3::ZERO, s.alpha);
+                    }
+                    film.add_first_hit(s.pixel, &s.first);
+                }
+                stats.totals.passes += 1;
+                at.first += n;
+                at.done += n;
+                at.passes += 1;
+                let rays = stats
+                    .depths
+                    .iter()
+                    .map(|d| d.closest.rays + d.shadow.rays)
+                    .sum();
+                let report = PassDone {
+                    pass: at.passes - 1,
+                    done: at.done,
+                    total,
+                    resumed_at: stats.totals.resumed_at_paths,
+                    rays,
+                    elapsed_s: start.elapsed().as_secs_f64(),
+                    stats: &stats,
+                };
+                observer.pass_done(&report, &film, &at);
+            }
         }
         let Some(adaptive) = settings.adaptive else {
             break;
@@ -503,6 +523,53 @@ pub struct Pass<'a> {
     pub index: u64,
     /// Who hears of its depths.
     pub observer: &'a dyn Observer,
+}
+
+/// What one pass gives: its samples in path order and its statistics.
+type PassResult = Result<(Vec<PathSample>, RenderStats), TraceError>;
+
+/// The passes of `ranges` (numbered from `at.passes`), at once when there are several, each
+/// on a thread of the current pool; results in pass order.
+fn render_passes(
+    ctx: &ShadingContext,
+    settings: &RenderSettings,
+    prepared: &Prepared,
+    backend: &dyn TraceBackend,
+    ranges: &[std::ops::Range<u64>],
+    at: &Position,
+    observer: &dyn Observer,
+) -> Vec<PassResult> {
+    let one = |k: usize| -> PassResult {
+        let pass = Pass {
+            index: at.passes + k as u64,
+            observer,
+        };
+        let mut stats = RenderStats::default();
+        let samples = render_pass(
+            ctx,
+            settings,
+            prepared,
+            backend,
+            ranges[k].clone(),
+            pass,
+            &mut stats,
+        )?;
+        Ok((samples, stats))
+    };
+    if ranges.len() == 1 {
+        return vec![one(0)];
+    }
+    let mut results: Vec<Option<PassResult>> = (0..ranges.len()).map(|_| None).collect();
+    rayon::scope(|s| {
+        for (k, slot) in results.iter_mut().enumerate() {
+            let one = &one;
+            s.spawn(move |_| *slot = Some(one(k)));
+        }
+    });
+    results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(TraceError("a pass did not finish".into()))))
+        .collect()
 }
 
 /// One pass of the paths numbered `range` in the loop of `settings.mode`.
