@@ -59,6 +59,10 @@ services:
       - "${PATHS_IN_FLIGHT:-1048576}"
       - --schedule
       - "${SCHEDULE:-pull}"
+      - --backups
+      - "${BACKUPS:-on}"
+      - --passes-in-flight
+      - "${PASSES_IN_FLIGHT:-2}"
       - --background
       - "${BACKGROUND:-0,0,0}"
       - --verbose

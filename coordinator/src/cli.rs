@@ -250,6 +250,10 @@ pub struct FarmArgs {
     /// or static (equal shares of each batch per worker: the baseline of the experiments).
     #[arg(long, value_enum, default_value_t = Schedule::Pull)]
     pub schedule: Schedule,
+    /// Farm, pull schedule: give a second lease on a task its worker is expected to finish
+    /// late (straggler backups; the first valid result wins).
+    #[arg(long, value_enum, default_value_t = Switch::On)]
+    pub backups: Switch,
 }
 
 impl FarmArgs {
@@ -313,6 +317,7 @@ impl FarmArgs {
                 max_message_bytes: self.max_message_bytes,
                 max_task_rays: self.max_task_rays.max(1),
                 schedule: self.schedule,
+                backups: self.backups == Switch::On,
                 max_workers: self.max_workers.max(1),
                 ..FarmConfig::default()
             },
@@ -813,4 +818,14 @@ pub fn write_text(path: &Path, text: &str) -> Result<()> {
         })
     })?;
     Ok(())
+}
+
+/// A feature switch on the command line.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Switch {
+    /// On.
+    #[default]
+    On,
+    /// Off.
+    Off,
 }

@@ -31,6 +31,8 @@ export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-1048576}
 export CPU_PERIOD_US=${CPU_PERIOD_US:-100000}
 export CPU_QUOTA_FULL_US=$CPU_PERIOD_US CPU_QUOTA_HALF_US=$((CPU_PERIOD_US / 2))
 export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US / 4))
+# Passes rendered at once (1: each depth's barrier stops the farm) and straggler backups.
+export PASSES_IN_FLIGHT=${PASSES_IN_FLIGHT:-2} BACKUPS=${BACKUPS:-on}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
@@ -55,4 +57,4 @@ cmp "$work/pull.exr" "$work/static.exr" || {
     exit 1
 }
 python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE" \
-    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US deploy/experiments/balance.sh"
+    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"

@@ -51,6 +51,9 @@ pub struct FarmConfig {
     pub spot_checks: usize,
     /// How tasks are given to workers.
     pub schedule: Schedule,
+    /// Pull schedule: straggler backups (a second lease on a task its holder will finish
+    /// late; see `dispatch_backups`).
+    pub backups: bool,
     /// Most workers connected at once; more are refused (`resource exhausted`).
     pub max_workers: usize,
     /// A work stream that sends no hello within this time is closed.
@@ -102,6 +105,7 @@ impl Default for FarmConfig {
             max_failures: 3,
             spot_checks: 2,
             schedule: Schedule::Pull,
+            backups: true,
             max_workers: 256,
             hello_timeout: Duration::from_secs(10),
             handshake_timeout: Duration::from_secs(10),
@@ -224,6 +228,8 @@ pub struct WorkerStats {
     /// Its results dropped because another worker's result for the task came first (or its
     /// lease had expired): work it did that a backup made useless.
     pub late_or_duplicate: u64,
+    /// Seconds it spent tracing those results: work the backups made useless.
+    pub wasted_s: f64,
     /// Its results that failed the checks.
     pub rejected: u64,
     /// Tasks it reported it could not trace.
@@ -616,6 +622,7 @@ impl Farm {
                 st.totals.late_or_duplicate += 1;
                 if let Some(w) = st.workers.get_mut(&id) {
                     w.stats.late_or_duplicate += 1;
+                    w.stats.wasted_s += result.trace_s.max(0.0);
                 }
             }
         }
@@ -783,7 +790,7 @@ impl Farm {
                 return;
             }
         }
-        if self.cfg.schedule == Schedule::Pull {
+        if self.cfg.schedule == Schedule::Pull && self.cfg.backups {
             self.dispatch_backups(st, now);
         }
     }
@@ -1197,7 +1204,7 @@ fn assign_equal_shares(st: &mut State, batch: &[usize]) {
     let ids: Vec<u32> = st
         .workers
         .iter()
-        .filter(|(_, w)| w.eligible() && w.credits > 0)
+        .filter(|(_, w)| w.eligible())
         .map(|(&id, _)| id)
         .collect();
     if ids.is_empty() {
