@@ -36,7 +36,8 @@ export PASSES_IN_FLIGHT=${PASSES_IN_FLIGHT:-2} BACKUPS=${BACKUPS:-on}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
-for schedule in pull static; do
+# The schedules to run (the report needs both).
+for schedule in ${SCHEDULES:-pull static}; do
     echo "balance: schedule $schedule" >&2
     SCHEDULE=$schedule STATS=$schedule.json OUTPUT=$schedule.exr \
         compose up -d --scale worker=0 >"$work/$schedule.log" 2>&1
@@ -51,6 +52,10 @@ for schedule in pull static; do
 done
 mkdir -p "$results/raw"
 cp "$work"/*.json "$work"/*.cpus "$work"/*.log "$results/raw/"
+if [ "${SCHEDULES:-pull static}" != "pull static" ]; then
+    echo "balance: raw results only (SCHEDULES=$SCHEDULES) in $results/raw" >&2
+    exit 0
+fi
 cmp "$work/pull.exr" "$work/static.exr" || {
     cp "$work"/*.exr "$results/raw/"
     echo "balance: the schedules gave different images (kept in $results/raw)" >&2
