@@ -107,8 +107,70 @@ pub struct ModeResult {
     pub trace_rays_per_s: Option<f64>,
     /// Seconds clustering (keys, sort, cut) over all depths.
     pub cluster_s: f64,
+    /// Against the unsorted wavefront of the same round, one ratio per round (the two ran
+    /// one after the other, so a burst of load on the machine hits both alike).
+    pub paired: Option<PairedRatios>,
     /// The full statistics of the render.
     pub stats: RenderStats,
+}
+
+/// Per-round ratios of one configuration's rays/s to the unsorted wavefront's.
+#[derive(Debug, Default, Serialize)]
+pub struct PairedRatios {
+    /// End to end.
+    pub end_to_end: Vec<f64>,
+    /// Trace phase, all depths.
+    pub trace: Vec<f64>,
+    /// Trace phase of the closest-hit rays, per depth (`[depth][round]`).
+    pub depth_trace: Vec<Vec<f64>>,
+}
+
+/// Median of `v` (NaN if empty).
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+/// Rays/s of a render: end to end, trace phase, and per depth of its closest-hit rays.
+fn speeds(stats: &RenderStats) -> (f64, f64, Vec<f64>) {
+    let (rays, traverse_s) = stats.depths.iter().fold((0u64, 0f64), |(r, t), d| {
+        (
+            r + d.closest.rays + d.shadow.rays,
+            t + d.closest.traverse_s + d.shadow.traverse_s,
+        )
+    });
+    let per_depth = stats
+        .depths
+        .iter()
+        .map(|d| d.closest.rays as f64 / d.closest.traverse_s.max(1e-9))
+        .collect();
+    (
+        stats.totals.rays_per_s,
+        rays as f64 / traverse_s.max(1e-9),
+        per_depth,
+    )
+}
+
+/// The paired ratios of `runs` (one per round) against `base` (the wavefront's, same rounds).
+fn paired(runs: &[render::RenderOutput], base: &[render::RenderOutput]) -> PairedRatios {
+    let mut p = PairedRatios::default();
+    for (r, b) in runs.iter().zip(base) {
+        let ((re, rt, rd), (be, bt, bd)) = (speeds(&r.stats), speeds(&b.stats));
+        p.end_to_end.push(re / be);
+        p.trace.push(rt / bt);
+        for (d, (x, y)) in rd.iter().zip(&bd).enumerate() {
+            if p.depth_trace.len() <= d {
+                p.depth_trace.push(Vec::new());
+            }
+            p.depth_trace[d].push(x / y);
+        }
+    }
+    p
 }
 
 /// One scene.
@@ -252,7 +314,16 @@ fn bench_scene(
             runs[k].push(out);
         }
     }
-    for (&(label, mode, _, _), mut runs) in configs.iter().zip(runs) {
+    let ratios: Vec<Option<PairedRatios>> = configs
+        .iter()
+        .zip(&runs)
+        .map(|(&(label, mode, ..), r)| {
+            let wavefront = configs.iter().position(|c| c.0 == "wavefront")?;
+            // Classic mode's trace phase is not separable from its shading.
+            (label != "wavefront" && mode != Mode::Classic).then(|| paired(r, &runs[wavefront]))
+        })
+        .collect();
+    for ((&(label, mode, _, _), mut runs), paired) in configs.iter().zip(runs).zip(ratios) {
         runs.sort_by(|a, b| a.stats.totals.render_s.total_cmp(&b.stats.totals.render_s));
         let out = runs.swap_remove(runs.len() / 2);
         let stats = out.stats;
@@ -272,6 +343,7 @@ fn bench_scene(
             end_to_end_rays_per_s: stats.totals.rays_per_s,
             trace_rays_per_s: (mode != Mode::Classic).then(|| rays as f64 / traverse_s.max(1e-9)),
             cluster_s,
+            paired,
             stats,
         });
         images.push(out.film.pixels());
@@ -350,6 +422,31 @@ fn markdown(report: &BenchReport) -> String {
     }
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
+    }
+    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
+    let cell = |v: Option<&Vec<f64>>| match v {
+        Some(v) if !v.is_empty() => {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            format!("{:.2}x [{lo:.2}, {hi:.2}]", median(v))
+        }
+        _ => "n/a".into(),
+    };
+    for s in &report.scenes {
+        for m in &s.modes {
+            let Some(p) = &m.paired else {
+                continue;
+            };
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} |\n",
+                s.scene,
+                m.mode,
+                cell(Some(&p.end_to_end)),
+                cell(Some(&p.trace)),
+                cell(p.depth_trace.get(1)),
+                cell(p.depth_trace.get(2)),
+            ));
+        }
     }
     md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
