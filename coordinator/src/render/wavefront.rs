@@ -3,12 +3,18 @@
 //!
 //! ```text
 //! generate   camera rays for every path                         (depth 0 only)
-//! order      cluster the depth's rays, or keep them in path order in fixed chunks
-//! traverse   the backend traces them; hits are matched back to paths by ray id
+//! order      cluster the depth's rays, or keep them in path order in fixed chunks; the
+//!            previous depth's queued shadow rays the same way
+//! traverse   the backend traces both sets as one batch; results are matched back to
+//!            paths by ray id
+//! resolve    the previous depth's unoccluded shadow rays add their light: that depth is done
 //! shade      emission, next-event estimation (shadow ray queued as data), BSDF sample
-//! shadow     order, trace and resolve the queued shadow rays the same way
 //! end        paths without a next ray retire; the others form the next depth
 //! ```
+//!
+//! A depth's shadow rays and the next depth's rays do not depend on each other, so they
+//! share a batch (on a farm, one barrier per depth instead of two); each path still adds
+//! its shadow light before it shades its next hit, in the order the classic loop does.
 //!
 //! Ray id = path id (index in the pass): every queue entry carries it and results are
 //! written back through it, never by position in a sorted order.
