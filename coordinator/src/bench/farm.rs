@@ -240,12 +240,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             Box::new(move || procedural::cornell_spheres(spheres).to_scene()),
         ),
     ];
-    let configs: Vec<(String, Option<(usize, usize)>)> = vec![
-        ("in-process".into(), None),
-        (format!("farm-1x{cores}"), Some((1, cores))),
+    // (name, (workers, threads each) or in process, passes in flight)
+    type Config = (String, Option<(usize, usize)>, usize);
+    let half = (cores / 2).max(1);
+    let configs: Vec<Config> = vec![
+        ("in-process".into(), None, 1),
+        (format!("farm-1x{cores}"), Some((1, cores)), 1),
+        (format!("farm-2x{half}"), Some((2, half)), 1),
         (
-            format!("farm-2x{}", (cores / 2).max(1)),
-            Some((2, (cores / 2).max(1))),
+            format!("farm-2x{half}, 2 passes in flight"),
+            Some((2, half)),
+            2,
         ),
     ];
     let mut results = Vec::new();
@@ -262,8 +267,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let prepared = Arc::new(Prepared::new(scene));
         let mut samples: Vec<Vec<Sample>> = configs.iter().map(|_| Vec::new()).collect();
         for _ in 0..repeat {
-            for (k, (_, workers)) in configs.iter().enumerate() {
-                samples[k].push(render_once(&prepared, &settings, *workers, cores)?);
+            for (k, (_, workers, passes)) in configs.iter().enumerate() {
+                let s = RenderSettings {
+                    passes_in_flight: *passes,
+                    ..settings.clone()
+                };
+                samples[k].push(render_once(&prepared, &s, *workers, cores)?);
             }
         }
         let medians: Vec<Sample> = samples
@@ -285,7 +294,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let runs: Vec<FarmRun> = configs
             .iter()
             .zip(&medians)
-            .map(|((c, _), s)| summarize(c, s, &reference, base))
+            .map(|((c, ..), s)| summarize(c, s, &reference, base))
             .collect();
         if let Some(bad) = runs.iter().find(|r| !r.identical) {
             bail!(
