@@ -483,9 +483,9 @@ fn corrupt_results_are_rejected_and_the_liar_is_blocklisted() {
 fn a_stalled_worker_loses_its_tasks_to_backups_or_to_lease_expiry() {
     let dir = Dir::new("stall");
     let want = reference(&dir, SMALL);
-    for schedule in ["pull", "static"] {
-        let out = dir.path(&format!("{schedule}.exr"));
-        let stats = dir.path(&format!("{schedule}.json"));
+    for (schedule, backups) in [("pull", "on"), ("static", "on"), ("pull", "off")] {
+        let out = dir.path(&format!("{schedule}-{backups}.exr"));
+        let stats = dir.path(&format!("{schedule}-{backups}.json"));
         let (mut coord, url) = coordinator(
             &out,
             &stats,
@@ -497,6 +497,8 @@ fn a_stalled_worker_loses_its_tasks_to_backups_or_to_lease_expiry() {
                 "1",
                 "--schedule",
                 schedule,
+                "--backups",
+                backups,
             ],
         );
         let _staller = worker(&url, "staller", &["--fault", "stall", "--credits", "1"]);
@@ -505,12 +507,12 @@ fn a_stalled_worker_loses_its_tasks_to_backups_or_to_lease_expiry() {
         let farm = farm_stats(&stats);
         let staller = worker_named(&farm, "staller");
         assert_eq!(staller["tasks"], 0, "{farm}");
-        if schedule == "pull" {
+        if (schedule, backups) == ("pull", "on") {
             // The idle honest worker takes backup leases of the staller's tasks.
             assert!(farm["totals"]["backups"].as_u64() >= Some(1), "{farm}");
         } else {
-            // No backups in the static baseline: the staller's lease expires and its share
-            // of the batch goes to the other worker.
+            // No backups in the static baseline or with --backups off: the staller's lease
+            // expires and its tasks go to the other worker.
             assert_eq!(farm["totals"]["backups"], 0, "{farm}");
             assert!(staller["lease_expiries"].as_u64() >= Some(1), "{farm}");
         }
