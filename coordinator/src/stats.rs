@@ -26,6 +26,16 @@ impl SizeHistogram {
             self.counts[b] += 1;
         }
     }
+
+    /// Adds another histogram's counts.
+    pub fn absorb(&mut self, o: &SizeHistogram) {
+        if self.counts.len() < o.counts.len() {
+            self.counts.resize(o.counts.len(), 0);
+        }
+        for (mine, &c) in self.counts.iter_mut().zip(&o.counts) {
+            *mine += c;
+        }
+    }
 }
 
 /// One kind of ray (closest-hit or shadow) at one depth.
@@ -176,12 +186,7 @@ impl RayStats {
     pub fn absorb(&mut self, o: RayStats) {
         self.rays += o.rays;
         self.clusters += o.clusters;
-        for (b, &c) in o.cluster_sizes.counts.iter().enumerate() {
-            if self.cluster_sizes.counts.len() <= b {
-                self.cluster_sizes.counts.resize(b + 1, 0);
-            }
-            self.cluster_sizes.counts[b] += c;
-        }
+        self.cluster_sizes.absorb(&o.cluster_sizes);
         self.node_tests += o.node_tests;
         self.tri_tests += o.tri_tests;
         self.node_fetches += o.node_fetches;

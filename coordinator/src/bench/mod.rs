@@ -327,21 +327,16 @@ fn bench_scene(
         runs.sort_by(|a, b| a.stats.totals.render_s.total_cmp(&b.stats.totals.render_s));
         let out = runs.swap_remove(runs.len() / 2);
         let stats = out.stats;
-        let (rays, traverse_s, cluster_s) =
-            stats
-                .depths
-                .iter()
-                .fold((0u64, 0f64, 0f64), |(r, t, c), d| {
-                    (
-                        r + d.closest.rays + d.shadow.rays,
-                        t + d.closest.traverse_s + d.shadow.traverse_s,
-                        c + d.closest.cluster_s + d.shadow.cluster_s,
-                    )
-                });
+        let cluster_s = stats
+            .depths
+            .iter()
+            .map(|d| d.closest.cluster_s + d.shadow.cluster_s)
+            .sum();
+        let (end_to_end, trace, _) = speeds(&stats);
         modes.push(ModeResult {
             mode: label.into(),
-            end_to_end_rays_per_s: stats.totals.rays_per_s,
-            trace_rays_per_s: (mode != Mode::Classic).then(|| rays as f64 / traverse_s.max(1e-9)),
+            end_to_end_rays_per_s: end_to_end,
+            trace_rays_per_s: (mode != Mode::Classic).then_some(trace),
             cluster_s,
             paired,
             stats,

@@ -995,7 +995,7 @@ impl Farm {
         }
         st.pending.extend(ids.iter().copied());
         self.dispatch(&mut st);
-        let mut idle_since: Option<Instant> = None;
+        let mut stuck_since: Option<Instant> = None;
         let mut last_log = Instant::now();
         let outcome = loop {
             if st.batches.get(&batch) == Some(&0) {
@@ -1007,9 +1007,9 @@ impl Farm {
             let eligible = st.workers.values().any(Worker::eligible);
             let working = !st.leases.is_empty();
             if eligible || working {
-                idle_since = None;
+                stuck_since = None;
             } else {
-                let since = *idle_since.get_or_insert_with(Instant::now);
+                let since = *stuck_since.get_or_insert_with(Instant::now);
                 let connected = st.workers.len();
                 let blocked = st.workers.values().filter(|w| w.stats.blocklisted).count();
                 let why = format!(
