@@ -17,7 +17,7 @@ use obvhs::{BvhBuildParams, triangle::Triangle};
 mod stream;
 mod wide;
 
-pub use stream::StreamScratch;
+pub use stream::{SOLO_BELOW, StreamScratch};
 
 use crate::ray::{Hit, NO_HIT, Ray};
 use wide::{Node4, PreparedRay, WIDEN};
@@ -61,14 +61,14 @@ pub struct Bvh {
 
 /// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
 /// to 128 deep, spilling to the heap only for deeper trees.
-struct NodeStack {
+pub(crate) struct NodeStack {
     small: [(u32, u16, f32); 128],
     len: usize,
     spill: Vec<(u32, u16, f32)>,
 }
 
 impl NodeStack {
-    fn new() -> Self {
+    pub(crate) fn new() -> Self {
         NodeStack {
             small: [(0, 0, 0.0); 128],
             len: 0,
@@ -84,6 +84,11 @@ impl NodeStack {
         } else {
             self.spill.push(entry);
         }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+        self.spill.clear();
     }
 
     #[inline(always)]
@@ -190,10 +195,27 @@ impl Bvh {
         if self.nodes.is_empty() {
             return;
         }
-        let pr = PreparedRay::new(ray);
+        // The root is inner node 0.
         let mut stack = NodeStack::new();
-        // (child, leaf count): the root is inner node 0.
-        let mut current = (0u32, 0u16);
+        self.descend(&PreparedRay::new(ray), 0, &mut stack, counters, stop, best);
+    }
+
+    /// Depth-first traversal of the subtree under inner node `root`, nearest child first,
+    /// improving `best`; `stop(best, prim)` ends it after a hit. Ray-stream traversal hands
+    /// its rays here once few of them share a subtree.
+    #[inline(always)]
+    fn descend(
+        &self,
+        pr: &PreparedRay,
+        root: u32,
+        stack: &mut NodeStack,
+        counters: &mut TraceCounters,
+        stop: impl Fn(&Hit, u32) -> bool,
+        best: &mut Hit,
+    ) {
+        stack.clear();
+        // (child, leaf count)
+        let mut current = (root, 0u16);
         loop {
             let (child, count) = current;
             if count > 0 {

@@ -11,23 +11,74 @@
 //! cluster's mean direction. The lists live in one arena: a stack entry names its child's
 //! list, the lists of one node's children are appended farthest first, and popping an entry
 //! truncates the arena to that list's end (everything beyond belongs to finished subtrees).
+//!
+//! Two rules keep a stream from doing more work than per-ray traversal:
+//! - Each list entry keeps the ray's entry distance into the child, and a ray whose best hit
+//!   has since come nearer than that is dropped from the child unvisited, as per-ray
+//!   traversal culls what it pops (on the 5 M-triangle benchmark scene's depth-1 rays this
+//!   took node tests per ray from 65.1 to 59.4, against 57.8 per ray).
+//! - A subtree reached by fewer than [`StreamScratch::solo_below`] rays is handed to per-ray
+//!   traversal, one ray after another: below that the list bookkeeping costs more than the
+//!   shared fetches save, and each ray visits the subtree nearest child first by its own
+//!   entry distances. The subtree's nodes are then likely still in cache for the next ray.
 
 use glam::Vec3;
 
-use super::{Bvh, PreparedRay, TraceCounters, wide};
+use super::{Bvh, NodeStack, PreparedRay, TraceCounters, WIDEN, wide};
 use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
-#[derive(Default)]
 pub struct StreamScratch {
     prepared: Vec<PreparedRay>,
     best: Vec<Hit>,
-    done: Vec<bool>,
-    arena: Vec<u32>,
+    /// (ray, entry distance into the list's subtree) pairs.
+    arena: Vec<(u32, f32)>,
     /// The entered-lane mask of each ray of the list being filtered.
     masks: Vec<u8>,
+    /// The four entry distances of each ray of the list being filtered.
+    nears: Vec<[f32; 4]>,
     /// (child, leaf count, list start, list length)
     stack: Vec<(u32, u16, u32, u32)>,
+    /// The per-ray traversal stack of rays that leave the stream.
+    ray_stack: NodeStack,
+    /// Below this many rays in a subtree the stream hands each of them to per-ray traversal.
+    pub solo_below: usize,
+}
+
+/// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
+/// benchmark scene, thresholds of 8 to 24 all traced about 1.55 times as fast as unsorted
+/// per-ray traversal, against 1.4 times for a stream that never splits (BENCHMARKS.md).
+pub const SOLO_BELOW: usize = 8;
+
+/// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
+/// since entry distances are never negative.
+const FINISHED: f32 = f32::NEG_INFINITY;
+
+impl StreamScratch {
+    /// The ray of arena entry `k` if it may still hit something in the entry's subtree: it
+    /// enters the subtree no farther than its best hit (with the node test's margin, as
+    /// per-ray traversal culls what it pops), which also rules out finished rays.
+    #[inline(always)]
+    fn live(&self, k: usize) -> Option<usize> {
+        let (ray, near) = self.arena[k];
+        let i = ray as usize;
+        (near <= self.best[i].t * WIDEN).then_some(i)
+    }
+}
+
+impl Default for StreamScratch {
+    fn default() -> Self {
+        StreamScratch {
+            prepared: Vec::new(),
+            best: Vec::new(),
+            arena: Vec::new(),
+            masks: Vec::new(),
+            nears: Vec::new(),
+            stack: Vec::new(),
+            ray_stack: NodeStack::new(),
+            solo_below: SOLO_BELOW,
+        }
+    }
 }
 
 impl Bvh {
@@ -75,7 +126,6 @@ impl Bvh {
         counters.rays += n as u64;
         s.prepared.clear();
         s.best.clear();
-        s.done.clear();
         s.arena.clear();
         s.stack.clear();
         let mut mean = Vec3::ZERO;
@@ -86,13 +136,13 @@ impl Bvh {
                 t: r.t_max,
                 ..Hit::MISS
             });
-            s.done.push(false);
             mean += r.dir;
         }
         if self.nodes.is_empty() || n == 0 {
             return;
         }
-        s.arena.extend(0..n as u32);
+        let solo = s.solo_below;
+        s.arena.extend((0..n as u32).map(|i| (i, 0.0)));
         s.stack.push((0, 0, 0, n as u32));
         while let Some((child, count, start, len)) = s.stack.pop() {
             let (start, len) = (start as usize, len as usize);
@@ -100,10 +150,9 @@ impl Bvh {
             if count > 0 {
                 let first = child as usize;
                 for k in start..start + len {
-                    let i = s.arena[k] as usize;
-                    if s.done[i] {
+                    let Some(i) = s.live(k) else {
                         continue;
-                    }
+                    };
                     let best = &mut s.best[i];
                     for j in first..first + count as usize {
                         counters.tri_tests += 1;
@@ -114,7 +163,7 @@ impl Bvh {
                             if t < best.t || prim < best.prim {
                                 *best = Hit { t, prim, u, v };
                                 if any_hit {
-                                    s.done[i] = true;
+                                    best.t = FINISHED;
                                     break;
                                 }
                             }
@@ -123,21 +172,44 @@ impl Bvh {
                 }
                 continue;
             }
+            if len < solo {
+                for k in start..start + len {
+                    let Some(i) = s.live(k) else {
+                        continue;
+                    };
+                    let best = &mut s.best[i];
+                    self.descend(
+                        &s.prepared[i],
+                        child,
+                        &mut s.ray_stack,
+                        counters,
+                        |_, _| any_hit,
+                        best,
+                    );
+                    if any_hit && best.prim != NO_HIT {
+                        best.t = FINISHED;
+                    }
+                }
+                continue;
+            }
             let node = &self.nodes[child as usize];
             counters.node_fetches += 1;
             // Filter the list's rays through the four child boxes at once.
             s.masks.clear();
+            s.nears.clear();
             let mut entered = 0u32;
             for k in start..start + len {
-                let i = s.arena[k] as usize;
-                let mask = if s.done[i] {
-                    0
-                } else {
-                    counters.node_tests += u64::from(node.valid.count_ones());
-                    s.prepared[i].enter4(node, s.best[i].t).0
+                let (mask, near) = match s.live(k) {
+                    Some(i) => {
+                        counters.node_tests += u64::from(node.valid.count_ones());
+                        let (mask, near) = s.prepared[i].enter4(node, s.best[i].t);
+                        (mask, near.to_array())
+                    }
+                    None => (0, [0.0; 4]),
                 };
                 entered |= mask;
                 s.masks.push(mask as u8);
+                s.nears.push(near);
             }
             // Children's lists are appended farthest first along the cluster's mean
             // direction, so the nearest is on top of the stack and at the arena's end.
@@ -146,8 +218,8 @@ impl Bvh {
                 let list_start = s.arena.len();
                 for k in 0..len {
                     if s.masks[k] >> lane & 1 == 1 {
-                        let ray = s.arena[start + k];
-                        s.arena.push(ray);
+                        let ray = s.arena[start + k].0;
+                        s.arena.push((ray, s.nears[k][lane]));
                     }
                 }
                 let list_len = s.arena.len() - list_start;
@@ -203,8 +275,8 @@ mod tests {
             .collect()
     }
 
-    /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays: closest hits and
-    /// occlusion of the stream equal the per-ray ones.
+    /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
+    /// thresholds: closest hits and occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
@@ -212,6 +284,8 @@ mod tests {
         let mut scratch = StreamScratch::default();
         let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
         for seed in 0..4u64 {
+            // A pure stream, the default hand-off, a late one, and per-ray from the root.
+            scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX][seed as usize];
             let rays = hard_rays(&scene, 250_000, seed);
             for (c, chunk) in (0..rays.len() as u32)
                 .collect::<Vec<_>>()

@@ -53,6 +53,97 @@ pub struct LayoutResult {
     pub per_ray_node_tests_per_ray: f64,
     /// Seconds to cluster the rays (keys, radix sort, cut).
     pub cluster_s: f64,
+    /// The streams with each hand-off threshold of `--solo-sweep`, round by round.
+    pub solo_sweep: Vec<SoloRun>,
+}
+
+/// One stream run of `--solo-sweep`.
+#[derive(Debug, Serialize)]
+pub struct SoloRun {
+    pub round: usize,
+    /// [`StreamScratch::solo_below`].
+    pub solo_below: usize,
+    pub mrays_per_s: f64,
+    /// Against unsorted per-ray traversal of the same rays, traced just before in the round.
+    pub against_unsorted: f64,
+    pub node_tests_per_ray: f64,
+    pub node_fetches_per_ray: f64,
+}
+
+/// What to do besides the renders' comparisons, from the command line.
+pub struct Options {
+    /// Depth-1 rays to trace.
+    pub rays: u32,
+    /// The directory to dump the rays and hits into, for the Embree comparison.
+    pub dump: Option<std::path::PathBuf>,
+    /// Hand-off thresholds to sweep.
+    pub solo_sweep: Vec<usize>,
+}
+
+/// Traces `clustering`'s clusters of `rays` as streams with each threshold of `solos`,
+/// three rounds, each round starting with unsorted per-ray traversal as its yardstick.
+fn sweep_solo(
+    prepared: &Prepared,
+    rays: &[Ray],
+    clustering: &cluster::Clustering,
+    hits: &mut [Hit],
+    solos: &[usize],
+) -> Vec<SoloRun> {
+    let mut runs = Vec::new();
+    if solos.is_empty() {
+        return runs;
+    }
+    let n = rays.len().max(1) as f64;
+    let mut scratch = StreamScratch::default();
+    for round in 0..3 {
+        let mut c = TraceCounters::default();
+        let start = Instant::now();
+        for r in rays {
+            std::hint::black_box(prepared.bvh.closest(r, &mut c));
+        }
+        let unsorted = mrays_per_s(rays.len(), start);
+        for &solo in solos {
+            scratch.solo_below = solo;
+            let mut c = TraceCounters::default();
+            let start = Instant::now();
+            trace_streams(prepared, rays, clustering, hits, &mut c, &mut scratch);
+            let v = mrays_per_s(rays.len(), start);
+            eprintln!(
+                "bench: solo sweep round {round}: below {solo}: {v:.3} Mrays/s, {:.2}x unsorted",
+                v / unsorted
+            );
+            runs.push(SoloRun {
+                round,
+                solo_below: solo,
+                mrays_per_s: v,
+                against_unsorted: v / unsorted,
+                node_tests_per_ray: c.node_tests as f64 / n,
+                node_fetches_per_ray: c.node_fetches as f64 / n,
+            });
+        }
+    }
+    runs
+}
+
+/// Traces each cluster of `clustering` as one stream.
+fn trace_streams(
+    prepared: &Prepared,
+    rays: &[Ray],
+    clustering: &cluster::Clustering,
+    hits: &mut [Hit],
+    counters: &mut TraceCounters,
+    scratch: &mut StreamScratch,
+) {
+    for c in &clustering.clusters {
+        let range = c.start as usize..(c.start + c.len) as usize;
+        prepared.bvh.closest_stream(
+            rays,
+            &clustering.order[range.clone()],
+            &mut hits[range],
+            counters,
+            scratch,
+        );
+    }
 }
 
 /// Camera rays through pseudo-random pixels, then a cosine-distributed direction from each
@@ -94,10 +185,10 @@ fn mrays_per_s(rays: usize, start: Instant) -> f64 {
 pub fn compare(
     prepared: &Prepared,
     params: &ClusterParams,
-    count: u32,
-    dump: Option<&Path>,
+    name: &str,
+    options: &Options,
 ) -> Result<LayoutResult> {
-    let rays = bounce_rays(prepared, count);
+    let rays = bounce_rays(prepared, options.rays);
     let tris = &prepared.scene.positions;
     let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
         .iter()
@@ -122,8 +213,14 @@ pub fn compare(
         .map(|r| prepared.bvh.closest(r, &mut counters).t)
         .collect();
     let ours_wide = mrays_per_s(rays.len(), start);
-    if let Some(prefix) = dump {
-        dump_rays(prefix, &prepared.scene.positions, &rays, &ours, ours_wide)?;
+    if let Some(dir) = &options.dump {
+        dump_rays(
+            &dir.join(name),
+            &prepared.scene.positions,
+            &rays,
+            &ours,
+            ours_wide,
+        )?;
     }
 
     let intersect = |indices: &[u32], ray: &ObvhsRay, id: usize| {
@@ -179,17 +276,16 @@ pub fn compare(
     let mut scratch = StreamScratch::default();
     let mut hits = vec![Hit::MISS; rays.len()];
     let start = Instant::now();
-    for c in &clustering.clusters {
-        let range = c.start as usize..(c.start + c.len) as usize;
-        prepared.bvh.closest_stream(
-            &rays,
-            &clustering.order[range.clone()],
-            &mut hits[range],
-            &mut stream_counters,
-            &mut scratch,
-        );
-    }
+    trace_streams(
+        prepared,
+        &rays,
+        &clustering,
+        &mut hits,
+        &mut stream_counters,
+        &mut scratch,
+    );
     let sorted_stream = mrays_per_s(rays.len(), start);
+    let solo_sweep = sweep_solo(prepared, &rays, &clustering, &mut hits, &options.solo_sweep);
     let n = rays.len().max(1) as f64;
     Ok(LayoutResult {
         sorted_per_ray_mrays_per_s: sorted_per_ray,
@@ -199,6 +295,7 @@ pub fn compare(
         stream_node_tests_per_ray: stream_counters.node_tests as f64 / n,
         per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
         cluster_s,
+        solo_sweep,
         rays: rays.len(),
         ours_mrays_per_s: ours_wide,
         obvhs_bvh2_mrays_per_s: obvhs_bvh2,

@@ -90,6 +90,11 @@ pub struct BenchArgs {
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
+    /// Also trace the depth-1 rays' clusters as streams that hand subtrees reached by fewer
+    /// than each of these many rays to per-ray traversal (0: never), in three rounds, each
+    /// against unsorted per-ray traversal of the same round.
+    #[arg(long, value_delimiter = ',')]
+    pub solo_sweep: Vec<usize>,
     /// Instead: in process against a local farm of 1 and 2 worker processes (farm.json,
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
@@ -241,8 +246,7 @@ fn bench_scene(
     settings: &RenderSettings,
     repeat: usize,
     rays_only: bool,
-    layout_rays: u32,
-    dump: Option<&std::path::Path>,
+    layouts: &layouts::Options,
 ) -> Result<SceneResult> {
     let triangles = scene.triangle_count();
     eprintln!("bench: {name}: {triangles} triangles, building the BVH");
@@ -354,12 +358,7 @@ fn bench_scene(
         bvh_build_s: prepared.bvh_build_s,
         identical_images,
         modes,
-        layouts: layouts::compare(
-            &prepared,
-            &settings.cluster,
-            layout_rays,
-            dump.map(|d| d.join(name)).as_deref(),
-        )?,
+        layouts: layouts::compare(&prepared, &settings.cluster, name, layouts)?,
     })
 }
 
@@ -414,6 +413,27 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_tests_per_ray,
             l.stream_node_fetches_per_ray
         ));
+    }
+    if report
+        .scenes
+        .iter()
+        .any(|s| !s.layouts.solo_sweep.is_empty())
+    {
+        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal of the same round:\n\n| scene | round | hand-off below | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|\n");
+        for s in &report.scenes {
+            for r in &s.layouts.solo_sweep {
+                md.push_str(&format!(
+                    "| {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
+                    s.scene,
+                    r.round,
+                    r.solo_below,
+                    r.mrays_per_s,
+                    r.against_unsorted,
+                    r.node_tests_per_ray,
+                    r.node_fetches_per_ray
+                ));
+            }
+        }
     }
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
@@ -553,8 +573,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 &lit,
                 repeat,
                 args.rays_only,
-                layout_rays,
-                args.dump_rays.as_deref(),
+                &layouts::Options {
+                    rays: layout_rays,
+                    dump: args.dump_rays.clone(),
+                    solo_sweep: args.solo_sweep.clone(),
+                },
             )
         })?;
         results.push(r);
