@@ -27,10 +27,14 @@ export CLUSTRACE_TOKEN=balance-$$ OUT=$work MIN_WORKERS=3
 export WIDTH=${WIDTH:-256} HEIGHT=${HEIGHT:-256} SPP=${SPP:-32}
 export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-1048576}
 # The CFS period of the CPU quotas (microseconds; Docker's default 100 ms): the quotas stay
-# 1.0, 0.5 and 0.25 of it.
+# 1.0, 0.5 and 0.25 of it, times CPU_SCALE_PERCENT (default 100). On a host with few cores
+# the quotas and the coordinator's own shading threads can ask for more CPU than there is;
+# a scale below 100 leaves the coordinator room, so that each worker gets its quota.
 export CPU_PERIOD_US=${CPU_PERIOD_US:-100000}
-export CPU_QUOTA_FULL_US=$CPU_PERIOD_US CPU_QUOTA_HALF_US=$((CPU_PERIOD_US / 2))
-export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US / 4))
+scale=${CPU_SCALE_PERCENT:-100}
+export CPU_QUOTA_FULL_US=$((CPU_PERIOD_US * scale / 100))
+export CPU_QUOTA_HALF_US=$((CPU_PERIOD_US * scale / 200))
+export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US * scale / 400))
 # Passes rendered at once (1: each depth's barrier stops the farm) and straggler backups.
 export PASSES_IN_FLIGHT=${PASSES_IN_FLIGHT:-2} BACKUPS=${BACKUPS:-on}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
@@ -62,4 +66,4 @@ cmp "$work/pull.exr" "$work/static.exr" || {
     exit 1
 }
 python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE" \
-    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"
+    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US CPU_SCALE_PERCENT=$scale PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"
