@@ -46,8 +46,10 @@ pub struct StreamScratch {
 }
 
 /// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
-/// benchmark scene, thresholds of 8 to 24 all traced about 1.55 times as fast as unsorted
-/// per-ray traversal, against 1.4 times for a stream that never splits (BENCHMARKS.md).
+/// benchmark scene a threshold of 8 traced 1.41 times as fast as unsorted per-ray traversal
+/// (median of three rounds), against 1.29 times for a stream that never hands over;
+/// thresholds up to 64 were within noise of 8, which keeps the most fetches shared
+/// (BENCHMARKS.md, `bench --solo-sweep`).
 pub const SOLO_BELOW: usize = 8;
 
 /// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
