@@ -193,10 +193,27 @@ fn worker(url: &str, name: &str, extra: &[&str]) -> Proc {
     )
 }
 
-fn farm_stats(path: &Path) -> serde_json::Value {
+/// A render of the bundled scene by a local farm (`extra` names the workers) to
+/// `name`.exr in `dir`, its statistics in `name`.json; the process and the two paths.
+fn local_farm(dir: &Dir, name: &str, image: &[&str], extra: &[&str]) -> (Proc, PathBuf, PathBuf) {
+    let (out, stats) = (
+        dir.path(&format!("{name}.exr")),
+        dir.path(&format!("{name}.json")),
+    );
+    let mut args = extra.to_vec();
+    args.extend(["--stats-json", stats.to_str().expect("utf-8 path")]);
+    let p = Proc::spawn(&mut render_cmd(&out, image, &args));
+    (p, out, stats)
+}
+
+/// The whole `--stats-json` document.
+fn all_stats(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).expect("stats");
-    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
-    v["farm"].clone()
+    serde_json::from_str(&text).expect("json")
+}
+
+fn farm_stats(path: &Path) -> serde_json::Value {
+    all_stats(path)["farm"].clone()
 }
 
 fn worker_named<'a>(farm: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
@@ -263,21 +280,12 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
     let dir = Dir::new("local");
     let want = reference(&dir, SMALL);
     for n in ["1", "2", "3"] {
-        let out = dir.path(&format!("farm-{n}.exr"));
-        let stats = dir.path(&format!("farm-{n}.json"));
-        let stats_arg = stats.to_str().expect("utf-8");
-        let mut p = Proc::spawn(&mut render_cmd(
-            &out,
+        let (mut p, out, stats) = local_farm(
+            &dir,
+            &format!("farm-{n}"),
             SMALL,
-            &[
-                "--workers",
-                n,
-                "--worker-threads",
-                "1",
-                "--stats-json",
-                stats_arg,
-            ],
-        ));
+            &["--workers", n, "--worker-threads", "1"],
+        );
         assert_same_image(&mut p, &out, &want);
         let farm = farm_stats(&stats);
         let workers = farm["workers"].as_array().expect("workers");
@@ -297,16 +305,9 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
 fn a_depths_rays_and_the_previous_depths_shadow_rays_share_one_batch() {
     let dir = Dir::new("batches");
     let want = reference(&dir, SMALL);
-    let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
-    let stats_arg = stats.to_str().expect("utf-8");
-    let mut p = Proc::spawn(&mut render_cmd(
-        &out,
-        SMALL,
-        &["--workers", "1", "--stats-json", stats_arg],
-    ));
+    let (mut p, out, stats) = local_farm(&dir, "farm", SMALL, &["--workers", "1"]);
     assert_same_image(&mut p, &out, &want);
-    let all: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let all = all_stats(&stats);
     // One pass: a batch per depth with rays, and one more for the last depth's shadow rays.
     assert_eq!(all["totals"]["passes"], 1, "{all}");
     let depths = all["depths"].as_array().expect("depths");
@@ -328,11 +329,9 @@ fn passes_in_flight_share_the_farm_and_change_no_pixel() {
     let dir = Dir::new("passes");
     let want = reference(&dir, LONG);
     for passes in ["1", "2", "3"] {
-        let out = dir.path(&format!("farm-{passes}.exr"));
-        let stats = dir.path(&format!("farm-{passes}.json"));
-        let stats_arg = stats.to_str().expect("utf-8");
-        let mut p = Proc::spawn(&mut render_cmd(
-            &out,
+        let (mut p, out, stats) = local_farm(
+            &dir,
+            &format!("farm-{passes}"),
             LONG,
             &[
                 "--workers",
@@ -341,10 +340,8 @@ fn passes_in_flight_share_the_farm_and_change_no_pixel() {
                 "1",
                 "--passes-in-flight",
                 passes,
-                "--stats-json",
-                stats_arg,
             ],
-        ));
+        );
         assert_same_image(&mut p, &out, &want);
         let farm = farm_stats(&stats);
         // Each pass in flight has a batch waiting at once with the others'.
@@ -400,8 +397,7 @@ fn remote_workers_render_the_in_process_image_and_a_wrong_token_gets_no_work() {
         / t["dispatched_rays"].as_f64().expect("rays");
     assert!(per_ray <= 48.0, "{per_ray} wire bytes per ray");
     // Each depth's traverse stage says where its time went.
-    let all: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let all = all_stats(&stats);
     let remote = &all["depths"][1]["closest"]["remote"];
     for key in ["send_s", "worker_trace_s", "receive_s", "wait_s"] {
         assert!(remote[key].as_f64() > Some(0.0), "{key} in {remote}");
