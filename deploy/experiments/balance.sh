@@ -37,6 +37,8 @@ export CPU_QUOTA_HALF_US=$((CPU_PERIOD_US * scale / 200))
 export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US * scale / 400))
 # Passes rendered at once (1: each depth's barrier stops the farm) and straggler backups.
 export PASSES_IN_FLIGHT=${PASSES_IN_FLIGHT:-2} BACKUPS=${BACKUPS:-on}
+# Tasks each worker holds at once (the compose file's default, 2, unless set).
+export WORKER_CREDITS=${WORKER_CREDITS:-2}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
@@ -66,4 +68,4 @@ cmp "$work/pull.exr" "$work/static.exr" || {
     exit 1
 }
 python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE" \
-    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US CPU_SCALE_PERCENT=$scale PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"
+    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US CPU_SCALE_PERCENT=$scale WORKER_CREDITS=$WORKER_CREDITS PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"
