@@ -251,6 +251,16 @@ impl Live {
                 "Backup leases for straggling tasks.",
                 t.backups,
             ),
+            (
+                "farm_cancels_total",
+                "Cancels sent for leases made useless.",
+                t.cancels,
+            ),
+            (
+                "farm_cancelled_total",
+                "Leases the workers dropped on a cancel.",
+                t.cancelled,
+            ),
             ("farm_rays_total", "Rays in accepted results.", t.rays),
             (
                 "farm_bytes_sent_total",

@@ -221,14 +221,17 @@ fn compose_renders_the_in_process_image_with_one_two_and_three_workers() {
         // again is listed twice, under the same name.
         let mut traced = std::collections::BTreeMap::new();
         for w in workers {
-            let work =
-                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0);
+            let work = ["tasks", "late_or_duplicate", "cancelled"]
+                .iter()
+                .map(|k| w[k].as_u64().unwrap_or(0))
+                .sum::<u64>();
             *traced
                 .entry(w["name"].as_str().unwrap_or("").to_string())
                 .or_insert(0) += work;
         }
         assert_eq!(traced.len(), n as usize, "{farm}");
-        // Every worker traced: an accepted result, or one a backup had beaten.
+        // Every worker took tasks: an accepted result, one a backup had beaten, or one it
+        // dropped on a cancel.
         assert!(traced.values().all(|&t| t > 0), "{farm}");
         p.compose_ok(&["down", "-v", "--remove-orphans", "-t", "1"]);
     }

@@ -291,9 +291,12 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
         let workers = farm["workers"].as_array().expect("workers");
         assert_eq!(workers.len().to_string(), n, "{farm}");
         for w in workers {
-            // Every worker traced: an accepted result, or one a backup had beaten.
-            let traced =
-                w["tasks"].as_u64().unwrap_or(0) + w["late_or_duplicate"].as_u64().unwrap_or(0);
+            // Every worker took tasks: an accepted result, one a backup had beaten, or one it
+            // dropped on a cancel.
+            let traced = ["tasks", "late_or_duplicate", "cancelled"]
+                .iter()
+                .map(|k| w[k].as_u64().unwrap_or(0))
+                .sum::<u64>();
             assert!(traced > 0, "an idle worker: {farm}");
             assert_eq!(w["state"], "left", "{farm}");
         }

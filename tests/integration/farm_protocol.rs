@@ -14,8 +14,11 @@ use tonic::{Code, Status, Streaming};
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::procedural::cornell_box;
 use clustrace_common::ray::Ray;
+use clustrace_common::trace::TraceError;
 use clustrace_common::wire;
-use clustrace_coordinator::farm::{Farm, FarmConfig, Kind, Outcome, SceneBlob, TaskSpec, service};
+use clustrace_coordinator::farm::{
+    Farm, FarmConfig, Kind, Outcome, SceneBlob, TaskOutput, TaskSpec, service,
+};
 use clustrace_proto as pb;
 use pb::coordinator_message::Msg as In;
 use pb::worker_message::Msg as Out;
@@ -192,6 +195,77 @@ fn test_rays(n: usize) -> Vec<Ray> {
         .collect()
 }
 
+/// The render thread's side: one batch of closest-hit rays, waited for on its own thread.
+fn one_batch(
+    s: &Server,
+    rays: &[Ray],
+    cluster_sizes: Vec<u32>,
+) -> std::thread::JoinHandle<Result<Vec<TaskOutput>, TraceError>> {
+    let spec = TaskSpec {
+        kind: Kind::Closest,
+        traversal: pb::Traversal::PerRay,
+        packed: wire::encode_rays(rays),
+        rays: Arc::new(rays.to_vec()),
+        cluster_sizes,
+    };
+    let farm = s.farm.clone();
+    std::thread::spawn(move || farm.run_batch(vec![spec]))
+}
+
+/// A hand-driven worker named `name`, welcomed to the job and ready with one credit.
+async fn ready_worker(
+    s: &Server,
+    name: &str,
+) -> (
+    mpsc::Sender<pb::WorkerMessage>,
+    Streaming<pb::CoordinatorMessage>,
+) {
+    let mut c = client(&s.url, Some(TOKEN), 1 << 20).await;
+    let (tx, mut inbound) = open(&mut c, hello(pb::PROTOCOL_VERSION, name))
+        .await
+        .expect("open");
+    let In::Welcome(w) = next(&mut inbound).await else {
+        panic!("expected a welcome")
+    };
+    assert_eq!(w.scene_hash, s.farm.scene().hash.to_vec());
+    tx.send(msg(Out::Ready(pb::Ready {
+        credits: 1,
+        ..pb::Ready::default()
+    })))
+    .await
+    .expect("send");
+    (tx, inbound)
+}
+
+/// The packed closest hits a correct worker returns for `task`.
+fn trace_exactly(s: &Server, task: &pb::Task) -> Vec<u8> {
+    clustrace_worker::trace_packed(
+        &s.bvh,
+        clustrace_worker::RayKind::Closest,
+        clustrace_common::trace::Traversal::PerRay,
+        &task.rays,
+        &task.cluster_sizes,
+    )
+    .expect("trace")
+    .0
+}
+
+/// The batch ended with exactly the coordinator's own hits for `rays`.
+fn assert_exact_hits(
+    s: &Server,
+    rays: &[Ray],
+    batch: std::thread::JoinHandle<Result<Vec<TaskOutput>, TraceError>>,
+) {
+    let outputs = batch.join().expect("batch thread").expect("batch");
+    let Outcome::Closest(hits) = &outputs[0].outcome else {
+        panic!("closest hits expected")
+    };
+    let mut c = TraceCounters::default();
+    for (r, h) in rays.iter().zip(hits) {
+        assert_eq!(*h, s.bvh.closest(r, &mut c));
+    }
+}
+
 #[test]
 fn truncated_duplicate_and_oversized_results_lose_nothing() {
     let s = server(FarmConfig {
@@ -199,47 +273,15 @@ fn truncated_duplicate_and_oversized_results_lose_nothing() {
         ..FarmConfig::default()
     });
     let rays = test_rays(1000);
-    let spec = TaskSpec {
-        kind: Kind::Closest,
-        traversal: pb::Traversal::PerRay,
-        packed: wire::encode_rays(&rays),
-        rays: Arc::new(rays.clone()),
-        cluster_sizes: vec![600, 400],
-    };
-    // The render thread's side: one batch, waited for on its own thread.
-    let batch = {
-        let farm = s.farm.clone();
-        std::thread::spawn(move || farm.run_batch(vec![spec]))
-    };
+    let batch = one_batch(&s, &rays, vec![600, 400]);
     s.rt.block_on(async {
-        let mut c = client(&s.url, Some(TOKEN), 1 << 20).await;
-        let (tx, mut inbound) = open(&mut c, hello(pb::PROTOCOL_VERSION, "raw"))
-            .await
-            .expect("open");
-        let In::Welcome(w) = next(&mut inbound).await else {
-            panic!("expected a welcome")
-        };
-        assert_eq!(w.scene_hash, s.farm.scene().hash.to_vec());
-        tx.send(msg(Out::Ready(pb::Ready {
-            credits: 1,
-            ..pb::Ready::default()
-        })))
-        .await
-        .expect("send");
-
+        let (tx, mut inbound) = ready_worker(&s, "raw").await;
         let In::Task(task) = next(&mut inbound).await else {
             panic!("expected a task")
         };
         assert_eq!(task.attempt, 0);
         assert_eq!(task.cluster_sizes, vec![600, 400]);
-        let (good, _) = clustrace_worker::trace_packed(
-            &s.bvh,
-            clustrace_worker::RayKind::Closest,
-            clustrace_common::trace::Traversal::PerRay,
-            &task.rays,
-            &task.cluster_sizes,
-        )
-        .expect("trace");
+        let good = trace_exactly(&s, &task);
         let result = |lease: u64, hits: Vec<u8>| {
             msg(Out::Result(pb::TaskResult {
                 lease,
@@ -271,14 +313,7 @@ fn truncated_duplicate_and_oversized_results_lose_nothing() {
         drop(tx);
         while let Ok(Some(_)) = inbound.message().await {}
     });
-    let outputs = batch.join().expect("batch thread").expect("batch");
-    let Outcome::Closest(hits) = &outputs[0].outcome else {
-        panic!("closest hits expected")
-    };
-    let mut c = TraceCounters::default();
-    for (r, h) in rays.iter().zip(hits) {
-        assert_eq!(*h, s.bvh.closest(r, &mut c));
-    }
+    assert_exact_hits(&s, &rays, batch);
     let stats = s.farm.stats();
     assert_eq!(stats.totals.rejected, 1);
     assert_eq!(stats.totals.requeued, 1);
@@ -327,4 +362,76 @@ fn truncated_duplicate_and_oversized_results_lose_nothing() {
         stats.totals.rays, 1000,
         "nothing accepted from the oversized message"
     );
+}
+
+/// A lease that expires is cancelled at its holder; the holder's cancelled answer returns the
+/// credit, and a task a worker gives back uncancelled goes to the queue again: every answer
+/// counts once, and the batch still ends with the exact hits.
+#[test]
+fn expired_leases_are_cancelled_and_given_back_tasks_requeued() {
+    let s = server(FarmConfig {
+        lease_timeout: Duration::from_millis(300),
+        ..FarmConfig::default()
+    });
+    let rays = test_rays(500);
+    let batch = one_batch(&s, &rays, vec![500]);
+    s.rt.block_on(async {
+        let (tx, mut inbound) = ready_worker(&s, "slow").await;
+        let In::Task(first) = next(&mut inbound).await else {
+            panic!("expected a task")
+        };
+        // Not answered: the lease expires and its holder is told to drop it.
+        let In::Cancel(cancel) = next(&mut inbound).await else {
+            panic!("expected the expired lease's cancel")
+        };
+        assert_eq!(cancel.lease, first.lease);
+        let dropped = |lease: u64| {
+            msg(Out::Cancelled(pb::TaskCancelled {
+                lease,
+                trace_s: 0.5,
+            }))
+        };
+        // The expired lease took the only credit: the answer returns it, and the task comes
+        // back.
+        tx.send(dropped(first.lease)).await.expect("send");
+        let In::Task(second) = next(&mut inbound).await else {
+            panic!("expected the task again")
+        };
+        assert_eq!(
+            (second.attempt, second.rays.clone()),
+            (1, first.rays.clone())
+        );
+        // Given back without a cancel: queued again, under a new lease.
+        tx.send(dropped(second.lease)).await.expect("send");
+        let In::Task(third) = next(&mut inbound).await else {
+            panic!("expected the given-back task again")
+        };
+        assert_eq!(third.attempt, 2);
+        assert_ne!(third.lease, second.lease);
+        tx.send(msg(Out::Result(pb::TaskResult {
+            lease: third.lease,
+            hits: trace_exactly(&s, &third),
+            counters: None,
+            trace_s: 0.0,
+        })))
+        .await
+        .expect("send");
+        drop(tx);
+        while let Ok(Some(_)) = inbound.message().await {}
+    });
+    assert_exact_hits(&s, &rays, batch);
+    let stats = s.farm.stats();
+    let t = &stats.totals;
+    assert_eq!(
+        (t.lease_expiries, t.cancels, t.cancelled, t.requeued),
+        (1, 1, 2, 2)
+    );
+    assert_eq!((t.dispatches, t.rays, t.late_or_duplicate), (3, 500, 0));
+    let w = stats
+        .workers
+        .iter()
+        .find(|w| w.name == "slow")
+        .expect("slow");
+    assert_eq!((w.cancelled, w.tasks), (2, 1));
+    assert!((w.wasted_s - 1.0).abs() < 1e-9, "{}", w.wasted_s);
 }

@@ -1,7 +1,8 @@
 //! The real worker binary against a coordinator that lies: scene bytes that do not hash to
 //! the hash it named are refused (no ready, nothing built from them), and a task for a scene
-//! the worker did not fetch and verify is refused (a failure, never a result). The fake
-//! coordinator is a hand-written gRPC server on loopback.
+//! the worker did not fetch and verify is refused (a failure, never a result). Besides, the
+//! worker honours cancels: a task cancelled while queued or while traced is dropped, and
+//! answered as cancelled. The fake coordinator is a hand-written gRPC server on loopback.
 
 use std::pin::Pin;
 use std::process::{Command, Stdio};
@@ -25,8 +26,8 @@ struct Liar {
     served: Vec<u8>,
     /// The hash it names for them.
     named: [u8; 32],
-    /// A task it sends once the worker is ready.
-    task: Option<pb::Task>,
+    /// What it sends once the worker is ready (tasks, cancels).
+    on_ready: Vec<pb::coordinator_message::Msg>,
     heard: Arc<Mutex<Vec<String>>>,
 }
 
@@ -55,20 +56,23 @@ impl pb::farm_server::Farm for Liar {
             })),
         }));
         let heard = self.heard.clone();
-        let task = self.task.clone();
+        let on_ready = self.on_ready.clone();
         tokio::spawn(async move {
             while let Ok(Some(m)) = inbound.message().await {
                 let line = match m.msg {
                     Some(In::Ready(_)) => {
-                        if let Some(t) = &task {
+                        for msg in &on_ready {
                             let _ = tx.send(Ok(pb::CoordinatorMessage {
-                                msg: Some(pb::coordinator_message::Msg::Task(t.clone())),
+                                msg: Some(msg.clone()),
                             }));
                         }
                         "ready".to_string()
                     }
                     Some(In::Failed(f)) => format!("failed: {}", f.reason),
-                    Some(In::Result(_)) => "result".to_string(),
+                    Some(In::Result(r)) => format!("result {}", r.lease),
+                    Some(In::Cancelled(c)) => {
+                        format!("cancelled {} after {} s", c.lease, c.trace_s)
+                    }
                     other => format!("{other:?}"),
                 };
                 heard.lock().expect("lock").push(line);
@@ -132,7 +136,7 @@ fn scene_bytes_that_do_not_match_their_hash_are_refused() {
     let liar = Liar {
         served: bytes,
         named,
-        task: None,
+        on_ready: Vec::new(),
         heard: Arc::default(),
     };
     let (heard, stderr) = against(liar, |h| h.iter().any(|l| l == "fetch"));
@@ -168,7 +172,7 @@ fn a_task_for_a_scene_the_worker_did_not_fetch_is_refused() {
     let liar = Liar {
         served: bytes,
         named,
-        task: Some(task),
+        on_ready: vec![pb::coordinator_message::Msg::Task(task)],
         heard: Arc::default(),
     };
     let (heard, _) = against(liar, |h| h.iter().any(|l| l.starts_with("failed")));
@@ -180,7 +184,76 @@ fn a_task_for_a_scene_the_worker_did_not_fetch_is_refused() {
         "{heard:?}"
     );
     assert!(
-        !heard.iter().any(|l| l == "result"),
+        !heard.iter().any(|l| l.starts_with("result")),
         "traced a foreign scene: {heard:?}"
+    );
+}
+
+#[test]
+fn cancelled_tasks_are_dropped_queued_or_half_traced() {
+    use pb::coordinator_message::Msg;
+    let scene = cornell_box().to_scene();
+    let bytes = wire::encode_geometry(&scene.positions);
+    let named = *blake3::hash(&bytes).as_bytes();
+    // 400 clusters of 1000 rays: long enough on one thread that the cancels, sent right
+    // behind the tasks, arrive while the first is traced and the second waits.
+    let rays: Vec<clustrace_common::ray::Ray> = (0..400_000u32)
+        .map(|i| {
+            let k = clustrace_common::rng::PathKey::new(3, i, 0);
+            clustrace_common::ray::Ray {
+                origin: glam::Vec3::new(0.0, 1.0, 0.0),
+                dir: glam::Vec3::new(k.uniform(0, 0) - 0.5, k.uniform(0, 1) - 0.5, 0.3).normalize(),
+                t_max: f32::INFINITY,
+            }
+        })
+        .collect();
+    let task = |lease: u64, rays: &[clustrace_common::ray::Ray]| {
+        Msg::Task(pb::Task {
+            lease,
+            attempt: 0,
+            scene_hash: named.to_vec(),
+            kind: pb::RayKind::Closest as i32,
+            traversal: pb::Traversal::PerRay as i32,
+            rays: wire::encode_rays(rays),
+            cluster_sizes: vec![1000; rays.len() / 1000],
+        })
+    };
+    let liar = Liar {
+        served: bytes,
+        named,
+        on_ready: vec![
+            task(1, &rays),
+            task(2, &rays[..2000]),
+            Msg::Cancel(pb::Cancel { lease: 2 }),
+            Msg::Cancel(pb::Cancel { lease: 1 }),
+            // Never held: ignored.
+            Msg::Cancel(pb::Cancel { lease: 77 }),
+        ],
+        heard: Arc::default(),
+    };
+    let answers = |h: &[String]| h.iter().filter(|l| *l != "ready" && *l != "fetch").count();
+    let answered = |h: &[String]| answers(h) >= 2;
+    let (heard, stderr) = against(liar, answered);
+    let started_one = heard
+        .iter()
+        .find_map(|l| l.strip_prefix("cancelled 1 after "))
+        .and_then(|s| s.strip_suffix(" s"))
+        .and_then(|s| s.parse::<f64>().ok());
+    assert!(
+        started_one.is_some_and(|s| s > 0.0),
+        "the task being traced was not dropped: {heard:?}\n{stderr}"
+    );
+    assert!(
+        heard.iter().any(|l| l.starts_with("cancelled 2 ")),
+        "the queued task was not dropped: {heard:?}\n{stderr}"
+    );
+    assert!(
+        !heard.iter().any(|l| l.starts_with("result")),
+        "a cancelled task was answered with a result: {heard:?}"
+    );
+    assert_eq!(
+        answers(&heard),
+        2,
+        "one answer per task, none for the unknown lease: {heard:?}"
     );
 }

@@ -1,11 +1,13 @@
 //! The worker's client loop: dial the coordinator (retrying with exponential backoff), say
 //! hello, fetch the job's scene by hash unless cached, report ready with credits, then trace
-//! tasks on the thread pool and return one result per task, until the coordinator says
-//! goodbye or the worker is stopped. Stopping (SIGTERM) sends `Leaving`, finishes the tasks
+//! tasks on the thread pool and return one answer per task (its result, or the notice that a
+//! cancel dropped it), until the coordinator says goodbye or the worker is stopped. Stopping (SIGTERM) sends `Leaving`, finishes the tasks
 //! held, returns their results and closes the stream.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, watch};
@@ -19,7 +21,7 @@ use pb::coordinator_message::Msg as In;
 use pb::worker_message::Msg as Out;
 
 use crate::scene_cache::{CachedScene, SceneCache, hex};
-use crate::{RayKind, trace_packed};
+use crate::{RayKind, trace_packed_unless};
 
 /// A deliberate misbehaviour, for the farm's fault tests.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -300,6 +302,8 @@ async fn session(
 
     let (done_tx, mut done_rx) = mpsc::unbounded_channel::<pb::WorkerMessage>();
     let (delayed_tx, mut delayed_rx) = mpsc::unbounded_channel::<pb::WorkerMessage>();
+    // The leases held, each with the flag a cancel sets.
+    let mut held: HashMap<u64, Arc<AtomicBool>> = HashMap::new();
     let mut in_flight = 0usize;
     let mut goodbye = false;
     let mut stopped = false;
@@ -321,10 +325,19 @@ async fn session(
                         continue;
                     }
                     in_flight += 1;
+                    let cancelled = Arc::new(AtomicBool::new(false));
+                    held.insert(task.lease, cancelled.clone());
                     let (scene, done, fault) = (scene.clone(), done_tx.clone(), cfg.fault);
                     pool.spawn(move || {
-                        let _ = done.send(pb::WorkerMessage { msg: Some(trace_task(&scene, task, fault)) });
+                        let answer = trace_task(&scene, task, fault, &cancelled);
+                        let _ = done.send(pb::WorkerMessage { msg: Some(answer) });
                     });
+                }
+                Ok(Some(pb::CoordinatorMessage { msg: Some(In::Cancel(c)) })) => {
+                    // Unknown: already answered (the answer crosses the cancel), or never held.
+                    if let Some(flag) = held.get(&c.lease) {
+                        flag.store(true, Ordering::Relaxed);
+                    }
                 }
                 Ok(Some(pb::CoordinatorMessage { msg: Some(In::Goodbye(g)) })) => {
                     tracing::info!("coordinator says goodbye: {}", g.reason);
@@ -335,6 +348,9 @@ async fn session(
                 Err(s) => return Err(from_status(&s)),
             },
             Some(result) = done_rx.recv() => {
+                if let Some(lease) = lease_of(&result) {
+                    held.remove(&lease);
+                }
                 if cfg.added_latency.is_zero() {
                     in_flight -= 1;
                     let _ = tx.send(result).await;
@@ -406,7 +422,22 @@ async fn fetch_scene(
     Ok((scene, total, t.elapsed().as_secs_f64()))
 }
 
-fn trace_task(scene: &CachedScene, task: pb::Task, fault: Option<Fault>) -> Out {
+/// The lease an answer is for.
+fn lease_of(answer: &pb::WorkerMessage) -> Option<u64> {
+    match &answer.msg {
+        Some(Out::Result(r)) => Some(r.lease),
+        Some(Out::Failed(f)) => Some(f.lease),
+        Some(Out::Cancelled(c)) => Some(c.lease),
+        _ => None,
+    }
+}
+
+fn trace_task(
+    scene: &CachedScene,
+    task: pb::Task,
+    fault: Option<Fault>,
+    cancelled: &AtomicBool,
+) -> Out {
     let start = Instant::now();
     let fail = |reason: String| {
         Out::Failed(pb::TaskFailed {
@@ -429,8 +460,20 @@ fn trace_task(scene: &CachedScene, task: pb::Task, fault: Option<Fault>) -> Out 
         Ok(pb::Traversal::Stream) => Traversal::Stream,
         _ => Traversal::PerRay,
     };
-    match trace_packed(&scene.bvh, kind, traversal, &task.rays, &task.cluster_sizes) {
-        Ok((mut hits, c)) => {
+    let traced = trace_packed_unless(
+        &scene.bvh,
+        kind,
+        traversal,
+        &task.rays,
+        &task.cluster_sizes,
+        cancelled,
+    );
+    match traced {
+        Ok(None) => Out::Cancelled(pb::TaskCancelled {
+            lease: task.lease,
+            trace_s: start.elapsed().as_secs_f64(),
+        }),
+        Ok(Some((mut hits, c))) => {
             if fault == Some(Fault::Corrupt) {
                 corrupt(kind, &mut hits);
             }

@@ -5,6 +5,8 @@
 pub mod client;
 pub mod scene_cache;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::Hit;
 use clustrace_common::trace::{Traversal, trace_cluster_closest, trace_cluster_occluded};
@@ -28,6 +30,21 @@ pub fn trace_packed(
     rays: &[u8],
     cluster_sizes: &[u32],
 ) -> Result<(Vec<u8>, TraceCounters), WireError> {
+    let never = AtomicBool::new(false);
+    trace_packed_unless(bvh, kind, traversal, rays, cluster_sizes, &never)
+        .map(|done| done.expect("never cancelled"))
+}
+
+/// As [`trace_packed`], but gives up (`Ok(None)`) once `cancelled` is set, checked before
+/// each cluster: a cancelled task stops within one cluster's work.
+pub fn trace_packed_unless(
+    bvh: &Bvh,
+    kind: RayKind,
+    traversal: Traversal,
+    rays: &[u8],
+    cluster_sizes: &[u32],
+    cancelled: &AtomicBool,
+) -> Result<Option<(Vec<u8>, TraceCounters)>, WireError> {
     let rays = wire::decode_rays(rays)?;
     let whole = [rays.len() as u32];
     let sizes = if cluster_sizes.is_empty() {
@@ -47,7 +64,15 @@ pub fn trace_packed(
         if ids.len() < rays.len() {
             ids.extend(ids.len() as u32..rays.len() as u32);
         }
-        trace_decoded(bvh, kind, traversal, &rays, sizes, &ids[..rays.len()])
+        trace_decoded(
+            bvh,
+            kind,
+            traversal,
+            &rays,
+            sizes,
+            &ids[..rays.len()],
+            cancelled,
+        )
     })
 }
 
@@ -63,13 +88,18 @@ fn trace_decoded(
     rays: &[clustrace_common::ray::Ray],
     sizes: &[u32],
     ids: &[u32],
-) -> Result<(Vec<u8>, TraceCounters), WireError> {
+    cancelled: &AtomicBool,
+) -> Result<Option<(Vec<u8>, TraceCounters)>, WireError> {
     let mut counters = TraceCounters::default();
     let mut at = 0usize;
+    let stop = || cancelled.load(Ordering::Relaxed);
     let bytes = match kind {
         RayKind::Closest => {
             let mut hits = vec![Hit::MISS; rays.len()];
             for &len in sizes {
+                if stop() {
+                    return Ok(None);
+                }
                 let r = at..at + len as usize;
                 trace_cluster_closest(
                     bvh,
@@ -86,6 +116,9 @@ fn trace_decoded(
         RayKind::Occlusion => {
             let mut blocked = vec![false; rays.len()];
             for &len in sizes {
+                if stop() {
+                    return Ok(None);
+                }
                 let r = at..at + len as usize;
                 trace_cluster_occluded(
                     bvh,
@@ -100,7 +133,7 @@ fn trace_decoded(
             blocked.into_iter().map(u8::from).collect()
         }
     };
-    Ok((bytes, counters))
+    Ok(Some((bytes, counters)))
 }
 
 #[cfg(test)]
@@ -162,5 +195,16 @@ mod tests {
             .is_err(),
             "cluster sizes must cover the rays"
         );
+        let cancelled = AtomicBool::new(true);
+        let dropped = trace_packed_unless(
+            &bvh,
+            RayKind::Closest,
+            Traversal::Stream,
+            &packed,
+            &[100, 400],
+            &cancelled,
+        )
+        .expect("valid rays");
+        assert!(dropped.is_none(), "a cancelled task is not traced");
     }
 }

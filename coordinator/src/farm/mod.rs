@@ -228,8 +228,12 @@ pub struct WorkerStats {
     /// Its results dropped because another worker's result for the task came first (or its
     /// lease had expired): work it did that a backup made useless.
     pub late_or_duplicate: u64,
-    /// Seconds it spent tracing those results: work the backups made useless.
+    /// Seconds it spent tracing those results, and tracing leases it then dropped on a
+    /// cancel: work the backups made useless.
     pub wasted_s: f64,
+    /// Its leases it dropped on a cancel (another lease of the task returned first), before
+    /// or while tracing them.
+    pub cancelled: u64,
     /// Its results that failed the checks.
     pub rejected: u64,
     /// Tasks it reported it could not trace.
@@ -289,6 +293,12 @@ pub struct FarmTotals {
     pub max_batches_in_flight: u64,
     /// Backup leases given for straggling tasks (pull schedule).
     pub backups: u64,
+    /// Cancels sent for leases made useless (a backup or the original returned first, or
+    /// the lease expired).
+    pub cancels: u64,
+    /// Leases the workers dropped on a cancel; the rest of the cancelled leases came back as
+    /// late results.
+    pub cancelled: u64,
     /// Largest task in rays chosen for the last batch.
     pub task_rays: u64,
 }
@@ -590,8 +600,18 @@ impl Farm {
                     w.stats.rays += rays;
                     w.stats.busy_s += result.trace_s.max(0.0);
                 }
-                // A backup lease of the same task (or its original) is now dead.
-                st.leases.retain(|_, l| l.task != lease.task);
+                // A backup lease of the same task (or its original) is now dead: its holder
+                // is told to drop it.
+                let dead: Vec<(u64, u32)> = st
+                    .leases
+                    .iter()
+                    .filter(|(_, l)| l.task == lease.task)
+                    .map(|(&k, l)| (k, l.worker))
+                    .collect();
+                for (k, holder) in dead {
+                    st.leases.remove(&k);
+                    cancel(&mut st, k, holder);
+                }
                 if let Some(slot) = st.tasks.get_mut(&lease.task) {
                     slot.output = Some(TaskOutput {
                         outcome,
@@ -625,6 +645,27 @@ impl Farm {
                     w.stats.wasted_s += result.trace_s.max(0.0);
                 }
             }
+        }
+        self.dispatch(&mut st);
+    }
+
+    /// A worker dropped a lease on a cancel: its credit returns. A lease still active (a
+    /// worker giving back a task nobody cancelled) goes back to the queue.
+    pub fn on_cancelled(&self, id: u32, dropped: &pb::TaskCancelled) {
+        let mut st = self.lock();
+        if let Some(w) = st.workers.get_mut(&id) {
+            w.credits += 1;
+            w.stats.cancelled += 1;
+            w.stats.wasted_s += dropped.trace_s.max(0.0);
+        }
+        st.totals.cancelled += 1;
+        if st
+            .leases
+            .get(&dropped.lease)
+            .is_some_and(|l| l.worker == id)
+            && let Some(l) = st.leases.remove(&dropped.lease)
+        {
+            requeue(&mut st, l.task);
         }
         self.dispatch(&mut st);
     }
@@ -696,6 +737,8 @@ impl Farm {
             if let Some(w) = st.workers.get_mut(&l.worker) {
                 w.stats.lease_expiries += 1;
             }
+            // A worker alive but slow stops spending time on a task now queued again.
+            cancel(&mut st, lease, l.worker);
             // Static schedule: a worker that lets a lease expire gives up its share of the
             // batch to whoever is free.
             for slot in st.tasks.values_mut().filter(|t| t.owner == Some(l.worker)) {
@@ -1218,6 +1261,20 @@ fn assign_equal_shares(st: &mut State, batch: &[usize]) {
         let k = (0..ids.len()).min_by_key(|&k| load[k]).unwrap_or(0);
         load[k] += slot.spec.rays.len();
         slot.owner = Some(ids[k]);
+    }
+}
+
+/// Tells worker `id` to drop `lease`, which the scheduler no longer holds: it answers with a
+/// cancelled notice, or with a result counted as late.
+fn cancel(st: &mut State, lease: u64, id: u32) {
+    let Some(w) = st.workers.get(&id) else {
+        return;
+    };
+    let sent = w.tx.send(Ok(pb::CoordinatorMessage {
+        msg: Some(Out::Cancel(pb::Cancel { lease })),
+    }));
+    if sent.is_ok() {
+        st.totals.cancels += 1;
     }
 }
 

@@ -203,6 +203,7 @@ impl FarmRpc for FarmService {
                         In::Ready(r) => farm.on_ready(id, &r),
                         In::Result(r) => farm.on_result(id, r),
                         In::Failed(f) => farm.on_failed(id, &f),
+                        In::Cancelled(c) => farm.on_cancelled(id, &c),
                         In::Leaving(_) => farm.on_leaving(id),
                         In::Hello(_) => {
                             let _ = tx.send(Err(Status::invalid_argument("a second hello")));
