@@ -19,7 +19,7 @@ x-worker: &worker
     - --threads
     - "${WORKER_THREADS:-1}"
     - --credits
-    - "${WORKER_CREDITS:-2}"
+    - "${WORKER_CREDITS:-4}"
     - --added-latency-ms
     - "${WORKER_LATENCY_MS:-0}"
   environment:
@@ -56,7 +56,7 @@ services:
       - --spp
       - "${SPP:-16}"
       - --paths-in-flight
-      - "${PATHS_IN_FLIGHT:-1048576}"
+      - "${PATHS_IN_FLIGHT:-4194304}"
       - --schedule
       - "${SCHEDULE:-pull}"
       - --backups

@@ -25,7 +25,10 @@ else
 fi
 export CLUSTRACE_TOKEN=balance-$$ OUT=$work MIN_WORKERS=3
 export WIDTH=${WIDTH:-256} HEIGHT=${HEIGHT:-256} SPP=${SPP:-32}
-export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-1048576}
+# Paths in flight: each pass's depths are batches that end at a barrier, so more paths in
+# flight mean fewer barriers (4 M paths: 64 batches at 256 spp against 256 with 1 M; the
+# coordinator then holds about 1.5 GB).
+export PATHS_IN_FLIGHT=${PATHS_IN_FLIGHT:-4194304}
 # The CFS period of the CPU quotas (microseconds; Docker's default 100 ms): the quotas stay
 # 1.0, 0.5 and 0.25 of it, times CPU_SCALE_PERCENT (default 100). On a host with few cores
 # the quotas and the coordinator's own shading threads can ask for more CPU than there is;
@@ -37,8 +40,8 @@ export CPU_QUOTA_HALF_US=$((CPU_PERIOD_US * scale / 200))
 export CPU_QUOTA_QUARTER_US=$((CPU_PERIOD_US * scale / 400))
 # Passes rendered at once (1: each depth's barrier stops the farm) and straggler backups.
 export PASSES_IN_FLIGHT=${PASSES_IN_FLIGHT:-2} BACKUPS=${BACKUPS:-on}
-# Tasks each worker holds at once (the compose file's default, 2, unless set).
-export WORKER_CREDITS=${WORKER_CREDITS:-2}
+# Tasks each worker holds at once (the compose file's default, 4, unless set).
+export WORKER_CREDITS=${WORKER_CREDITS:-4}
 if docker-compose version >/dev/null 2>&1; then dc=(docker-compose); else dc=(docker compose); fi
 compose() { timeout 900 "${dc[@]}" -p "$project" -f deploy/docker-compose.yml --profile hetero "$@"; }
 trap 'compose down -v --remove-orphans -t 1 >/dev/null 2>&1 || true; rm -rf "$work"' EXIT
@@ -68,4 +71,4 @@ cmp "$work/pull.exr" "$work/static.exr" || {
     exit 1
 }
 python3 deploy/experiments/balance_report.py "$work" "$results" "$SCENE" \
-    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US CPU_SCALE_PERCENT=$scale WORKER_CREDITS=$WORKER_CREDITS PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"
+    "SPP=$SPP CPU_PERIOD_US=$CPU_PERIOD_US CPU_SCALE_PERCENT=$scale WORKER_CREDITS=$WORKER_CREDITS PATHS_IN_FLIGHT=$PATHS_IN_FLIGHT PASSES_IN_FLIGHT=$PASSES_IN_FLIGHT BACKUPS=$BACKUPS deploy/experiments/balance.sh"

@@ -25,8 +25,9 @@ def load(work: Path, schedule: str) -> dict:
     merged = {}
     for w in farm["workers"]:
         m = merged.setdefault(w["name"], {"name": w["name"], "rays": 0, "tasks": 0, "busy_s": 0.0,
-                                          "barrier_idle_s": 0.0, "wasted_s": 0.0, "sessions": 0})
-        for k in ("rays", "tasks", "busy_s", "barrier_idle_s", "wasted_s"):
+                                          "barrier_idle_s": 0.0, "wasted_s": 0.0, "cancelled": 0,
+                                          "sessions": 0})
+        for k in ("rays", "tasks", "busy_s", "barrier_idle_s", "wasted_s", "cancelled"):
             m[k] += w.get(k, 0)
         m["sessions"] += 1
     workers = [w for w in merged.values() if w["tasks"] > 0 or w["name"] in cpus]
@@ -54,6 +55,7 @@ def load(work: Path, schedule: str) -> dict:
             "busy_s": w["busy_s"],
             "barrier_idle_s": w["barrier_idle_s"],
             "wasted_s": w["wasted_s"],
+            "cancelled": w["cancelled"],
             "sessions": w["sessions"],
         })
     return {
@@ -86,13 +88,13 @@ def main() -> None:
         md.append(f"| {r['schedule']} | {r['makespan_s']:.2f} | {r['ideal_makespan_s']:.2f} | "
                   f"{100 * r['over_ideal']:+.1f} % | {r['ideal_service_s']:.2f} | "
                   f"{100 * r['over_ideal_service']:+.1f} % | {r['rays_per_s'] / 1e6:.2f} |")
-    md += ["", "| schedule | worker | CPUs | CPU share | ray share | tasks | busy s | idle at barriers s | lost to backups s |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    md += ["", "| schedule | worker | CPUs | CPU share | ray share | tasks | busy s | idle at barriers s | lost to backups s | dropped on cancel |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         for w in r["workers"]:
             md.append(f"| {r['schedule']} | {w['service']} | {w['cpus']:.2f} | {100 * w['cpu_share']:.0f} % | "
                       f"{100 * w['ray_share']:.0f} % | {w['tasks']} | {w['busy_s']:.2f} | {w['barrier_idle_s']:.2f} | "
-                      f"{w['wasted_s']:.2f} |")
+                      f"{w['wasted_s']:.2f} | {w['cancelled']} |")
     (out / "balance.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 
