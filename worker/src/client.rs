@@ -1,8 +1,9 @@
 //! The worker's client loop: dial the coordinator (retrying with exponential backoff), say
 //! hello, fetch the job's scene by hash unless cached, report ready with credits, then trace
 //! tasks on the thread pool and return one answer per task (its result, or the notice that a
-//! cancel dropped it), until the coordinator says goodbye or the worker is stopped. Stopping (SIGTERM) sends `Leaving`, finishes the tasks
-//! held, returns their results and closes the stream.
+//! cancel dropped it), until the coordinator says goodbye or the worker is stopped. Stopping
+//! (SIGTERM) sends `Leaving`, finishes the tasks held, returns their results and closes the
+//! stream.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
