@@ -15,7 +15,7 @@ use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
 use clustrace_common::ray::Ray;
-use clustrace_common::trace::Cluster;
+use clustrace_common::trace::{Cluster, Traversal};
 
 /// How rays are grouped.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
@@ -121,33 +121,55 @@ pub enum ClusterPolicy {
     Auto,
 }
 
-/// Rays per depth below which sorting is not expected to pay: at about 150 k rays per depth
-/// sorted tracing was 0.97–1.07× unsorted, at 1 M it was 1.2–1.7× (BENCHMARKS.md).
+/// Rays per depth below which sorting is not expected to pay when clusters are traced ray by
+/// ray: at about 150 k rays per depth sorted tracing was 0.97–1.07× unsorted, at 1 M it was
+/// 1.2–1.7× (BENCHMARKS.md).
 pub const AUTO_MIN_RAYS: usize = 256 * 1024;
+
+/// The same for clusters traced as streams: sorted streams beat both the unsorted wavefront
+/// and unsorted streams down to the 80 k rays of the sphere scenes' depth 5 (1.15× and 1.32×
+/// the wavefront on 1 M and 5 M triangles, where unsorted streams were 0.88× and 0.92×), and
+/// on the 1 M scene's camera rays (5.91 against 4.44 M rays/s unsorted; 0.94× on 5 M, where
+/// depth 0 is a small share of the work). BENCHMARKS.md, "The automatic policy with
+/// streams". Below 80 k rays it is not measured: 32 Ki is where a depth's keys, sized to
+/// about a thousand rays each, no longer make more than a few dozen clusters.
+pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 
 /// BVH size below which sorting is not expected to pay: such a tree stays in the caches
 /// whatever the ray order, and the sort is pure cost (the 10 k-triangle scene, 1 MB).
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
 
-/// Whether to sort `rays` rays over a BVH of `bvh_bytes`, and why. Camera rays are never
-/// sorted by the automatic policy: generated in tile order they are coherent already, and
-/// sorting them lost (0.89× on the largest real model, BENCHMARKS.md).
+/// Whether to sort `rays` rays over a BVH of `bvh_bytes` for clusters traced by
+/// `traversal`, and why. Ray by ray, camera rays are never sorted by the automatic policy:
+/// generated in tile order they are coherent already, and sorting them lost (0.89× on the
+/// largest real model, BENCHMARKS.md); streams gain from sorting them.
 pub fn decide(
     policy: ClusterPolicy,
     camera_rays: bool,
     rays: usize,
     bvh_bytes: usize,
+    traversal: Traversal,
 ) -> (bool, &'static str) {
-    match policy {
-        ClusterPolicy::Always => (true, "policy always"),
-        ClusterPolicy::Auto if camera_rays => (false, "camera rays are coherent in tile order"),
-        ClusterPolicy::Auto if rays < AUTO_MIN_RAYS => {
-            (false, "too few rays for coherent clusters")
-        }
-        ClusterPolicy::Auto if bvh_bytes < AUTO_MIN_BVH_BYTES => {
+    match (policy, traversal) {
+        (ClusterPolicy::Always, _) => (true, "policy always"),
+        (ClusterPolicy::Auto, _) if bvh_bytes < AUTO_MIN_BVH_BYTES => {
             (false, "the BVH fits in cache: sorting only costs")
         }
-        ClusterPolicy::Auto => (true, "many rays over a BVH larger than the caches"),
+        (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => {
+            (false, "too few rays to fill a stream's clusters")
+        }
+        (ClusterPolicy::Auto, Traversal::Stream) => {
+            (true, "streams over a BVH larger than the caches")
+        }
+        (ClusterPolicy::Auto, Traversal::PerRay) if camera_rays => {
+            (false, "camera rays are coherent in tile order")
+        }
+        (ClusterPolicy::Auto, Traversal::PerRay) if rays < AUTO_MIN_RAYS => {
+            (false, "too few rays for coherent clusters")
+        }
+        (ClusterPolicy::Auto, Traversal::PerRay) => {
+            (true, "many rays over a BVH larger than the caches")
+        }
     }
 }
 
@@ -382,11 +404,22 @@ mod tests {
 
     #[test]
     fn auto_policy_sorts_only_many_rays_over_a_large_bvh() {
-        assert!(decide(ClusterPolicy::Always, true, 10, 10).0);
-        assert!(!decide(ClusterPolicy::Auto, false, 1000, 1 << 30).0);
-        assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 20).0);
-        assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, 1 << 30).0);
-        assert!(decide(ClusterPolicy::Auto, false, 1 << 20, 1 << 30).0);
+        use Traversal::{PerRay, Stream};
+        let (big, small) = (1 << 30, 1 << 20);
+        for t in [PerRay, Stream] {
+            assert!(decide(ClusterPolicy::Always, true, 10, 10, t).0);
+            assert!(!decide(ClusterPolicy::Auto, false, 1000, big, t).0);
+            assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, small, t).0);
+            assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, small, t).0);
+            assert!(decide(ClusterPolicy::Auto, false, 1 << 20, big, t).0);
+        }
+        // Ray by ray: never camera rays, nor depths of fewer than 256 Ki rays.
+        assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, big, PerRay).0);
+        assert!(!decide(ClusterPolicy::Auto, false, 100_000, big, PerRay).0);
+        // As streams: camera rays and depths down to 32 Ki rays.
+        assert!(decide(ClusterPolicy::Auto, true, 1 << 20, big, Stream).0);
+        assert!(decide(ClusterPolicy::Auto, false, 80_000, big, Stream).0);
+        assert!(!decide(ClusterPolicy::Auto, false, 20_000, big, Stream).0);
     }
 
     #[test]

@@ -65,6 +65,7 @@ fn order_rays(
             camera_rays,
             ids.len(),
             sc.bvh_bytes,
+            settings.traversal,
         );
         stats.sorted.push((sort, why.to_string()));
         if sort {
