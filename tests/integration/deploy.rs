@@ -221,10 +221,7 @@ fn compose_renders_the_in_process_image_with_one_two_and_three_workers() {
         // again is listed twice, under the same name.
         let mut traced = std::collections::BTreeMap::new();
         for w in workers {
-            let work = ["tasks", "late_or_duplicate", "cancelled"]
-                .iter()
-                .map(|k| w[k].as_u64().unwrap_or(0))
-                .sum::<u64>();
+            let work = crate::farm::tasks_taken(w);
             *traced
                 .entry(w["name"].as_str().unwrap_or("").to_string())
                 .or_insert(0) += work;

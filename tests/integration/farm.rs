@@ -216,6 +216,15 @@ fn farm_stats(path: &Path) -> serde_json::Value {
     all_stats(path)["farm"].clone()
 }
 
+/// Tasks a worker's statistics show it took: accepted results, results a backup had beaten,
+/// and tasks it dropped on a cancel.
+pub(crate) fn tasks_taken(worker: &serde_json::Value) -> u64 {
+    ["tasks", "late_or_duplicate", "cancelled"]
+        .iter()
+        .map(|k| worker[k].as_u64().unwrap_or(0))
+        .sum()
+}
+
 fn worker_named<'a>(farm: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     farm["workers"]
         .as_array()
@@ -293,11 +302,7 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
         for w in workers {
             // Every worker took tasks: an accepted result, one a backup had beaten, or one it
             // dropped on a cancel.
-            let traced = ["tasks", "late_or_duplicate", "cancelled"]
-                .iter()
-                .map(|k| w[k].as_u64().unwrap_or(0))
-                .sum::<u64>();
-            assert!(traced > 0, "an idle worker: {farm}");
+            assert!(tasks_taken(w) > 0, "an idle worker: {farm}");
             assert_eq!(w["state"], "left", "{farm}");
         }
         assert_eq!(farm["totals"]["rejected"], 0);

@@ -86,6 +86,16 @@ pub(crate) fn msg(m: Out) -> pb::WorkerMessage {
     pb::WorkerMessage { msg: Some(m) }
 }
 
+/// A result message for `lease` carrying the packed `hits`.
+pub(crate) fn result(lease: u64, hits: Vec<u8>) -> pb::WorkerMessage {
+    msg(Out::Result(pb::TaskResult {
+        lease,
+        hits,
+        counters: None,
+        trace_s: 0.0,
+    }))
+}
+
 pub(crate) fn hello(version: u32, name: &str) -> pb::WorkerMessage {
     msg(Out::Hello(pb::Hello {
         protocol_version: version,
@@ -282,14 +292,6 @@ fn truncated_duplicate_and_oversized_results_lose_nothing() {
         assert_eq!(task.attempt, 0);
         assert_eq!(task.cluster_sizes, vec![600, 400]);
         let good = trace_exactly(&s, &task);
-        let result = |lease: u64, hits: Vec<u8>| {
-            msg(Out::Result(pb::TaskResult {
-                lease,
-                hits,
-                counters: None,
-                trace_s: 0.0,
-            }))
-        };
         // Truncated: refused, and the task comes back as a new lease.
         tx.send(result(task.lease, good[..good.len() - 1].to_vec()))
             .await
@@ -328,14 +330,9 @@ fn truncated_duplicate_and_oversized_results_lose_nothing() {
             .await
             .expect("open");
         let _ = next(&mut inbound).await;
-        tx.send(msg(Out::Result(pb::TaskResult {
-            lease: 12345,
-            hits: vec![0; 100 << 10],
-            counters: None,
-            trace_s: 0.0,
-        })))
-        .await
-        .expect("send");
+        tx.send(result(12345, vec![0; 100 << 10]))
+            .await
+            .expect("send");
         let end = tokio::time::timeout(Duration::from_secs(30), async {
             loop {
                 match inbound.message().await {
@@ -408,14 +405,9 @@ fn expired_leases_are_cancelled_and_given_back_tasks_requeued() {
         };
         assert_eq!(third.attempt, 2);
         assert_ne!(third.lease, second.lease);
-        tx.send(msg(Out::Result(pb::TaskResult {
-            lease: third.lease,
-            hits: trace_exactly(&s, &third),
-            counters: None,
-            trace_s: 0.0,
-        })))
-        .await
-        .expect("send");
+        tx.send(result(third.lease, trace_exactly(&s, &third)))
+            .await
+            .expect("send");
         drop(tx);
         while let Ok(Some(_)) = inbound.message().await {}
     });
