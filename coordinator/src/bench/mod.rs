@@ -74,6 +74,14 @@ pub struct BenchArgs {
     /// Renders per mode; the one with the median time is reported (default 3, quick 1).
     #[arg(long)]
     pub repeat: Option<usize>,
+    /// Most paths traced together, i.e. the rays of one depth of one pass (default 1 Mi:
+    /// 512² pixels at 4 spp in one pass).
+    #[arg(long)]
+    pub paths_in_flight: Option<usize>,
+    /// Only these configurations (the unsorted wavefront always runs, as the yardstick):
+    /// classic, clustered, clustered-stream, clustered-auto, clustered-auto-stream.
+    #[arg(long, value_delimiter = ',')]
+    pub modes: Vec<String>,
     /// How rays are clustered.
     #[command(flatten)]
     pub cluster: crate::cli::ClusterArgs,
@@ -246,6 +254,7 @@ fn bench_scene(
     settings: &RenderSettings,
     repeat: usize,
     rays_only: bool,
+    only_modes: &[String],
     layouts: &layouts::Options,
 ) -> Result<SceneResult> {
     let triangles = scene.triangle_count();
@@ -292,11 +301,24 @@ fn bench_scene(
             ClusterPolicy::Auto,
         ),
     ];
-    let configs = if rays_only {
-        &all_configs[..0]
-    } else {
-        &all_configs[..]
-    };
+    if let Some(unknown) = only_modes
+        .iter()
+        .find(|m| !all_configs.iter().any(|c| c.0 == m.as_str()))
+    {
+        anyhow::bail!(
+            "--modes: no configuration {unknown:?} (there are {})",
+            all_configs.map(|c| c.0).join(", ")
+        );
+    }
+    let configs: Vec<_> = all_configs
+        .into_iter()
+        .filter(|c| {
+            !rays_only
+                && (only_modes.is_empty()
+                    || c.0 == "wavefront"
+                    || only_modes.iter().any(|m| m == c.0))
+        })
+        .collect();
     // Repeat round-robin over the configurations, so that a burst of load on the shared
     // machine hits them all alike; keep each configuration's run of median render time.
     let mut runs: Vec<Vec<render::RenderOutput>> = configs.iter().map(|_| Vec::new()).collect();
@@ -510,6 +532,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         spp,
         max_depth: 5,
         cluster: args.cluster.params(),
+        max_paths_in_flight: args
+            .paths_in_flight
+            .unwrap_or(RenderSettings::default().max_paths_in_flight),
         ..RenderSettings::default()
     };
     type MakeScene = Box<dyn Fn() -> Result<Scene> + Sync>;
@@ -573,6 +598,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 &lit,
                 repeat,
                 args.rays_only,
+                &args.modes,
                 &layouts::Options {
                     rays: layout_rays,
                     dump: args.dump_rays.clone(),
@@ -587,8 +613,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         date: utc_date(),
         settings: format!(
-            "{size}x{size}, {spp} spp, max depth {}, {} threads, median of {repeat} renders per mode",
+            "{size}x{size}, {spp} spp, max depth {}, {} paths in flight, {} threads, median of {repeat} renders per mode",
             settings.max_depth,
+            settings.max_paths_in_flight,
             pool.current_num_threads()
         ),
         scenes: results,
