@@ -79,7 +79,8 @@ pub struct BenchArgs {
     #[arg(long)]
     pub paths_in_flight: Option<usize>,
     /// Only these configurations (the unsorted wavefront always runs, as the yardstick):
-    /// classic, clustered, clustered-stream, clustered-auto, clustered-auto-stream.
+    /// classic, clustered, clustered-stream, clustered-auto, clustered-auto-stream,
+    /// wavefront-again (the wavefront once more: the noise of the paired ratios).
     #[arg(long, value_delimiter = ',')]
     pub modes: Vec<String>,
     /// How rays are clustered.
@@ -248,6 +249,80 @@ pub fn utc_date() -> String {
     format!("{y:04}-{m:02}-{d:02}")
 }
 
+/// A benchmark configuration: label, mode, traversal, sorting policy.
+type Config = (&'static str, Mode, Traversal, ClusterPolicy);
+
+/// Every configuration, in the order each round runs them. The last is the unsorted
+/// wavefront again: its paired ratio to the first run of the round is the noise of two
+/// identical renders a few seconds apart, against which the other ratios are read.
+const CONFIGS: [Config; 7] = [
+    (
+        "classic",
+        Mode::Classic,
+        Traversal::PerRay,
+        ClusterPolicy::Always,
+    ),
+    (
+        "wavefront",
+        Mode::Wavefront,
+        Traversal::PerRay,
+        ClusterPolicy::Always,
+    ),
+    (
+        "clustered",
+        Mode::Clustered,
+        Traversal::PerRay,
+        ClusterPolicy::Always,
+    ),
+    (
+        "clustered-stream",
+        Mode::Clustered,
+        Traversal::Stream,
+        ClusterPolicy::Always,
+    ),
+    (
+        "clustered-auto",
+        Mode::Clustered,
+        Traversal::PerRay,
+        ClusterPolicy::Auto,
+    ),
+    (
+        "clustered-auto-stream",
+        Mode::Clustered,
+        Traversal::Stream,
+        ClusterPolicy::Auto,
+    ),
+    (
+        "wavefront-again",
+        Mode::Wavefront,
+        Traversal::PerRay,
+        ClusterPolicy::Always,
+    ),
+];
+
+/// The configurations to run: none for `--rays-only`, all without `--modes`, else the
+/// unsorted wavefront (every ratio's yardstick) and the ones named.
+fn configs(only_modes: &[String], rays_only: bool) -> Result<Vec<Config>> {
+    if let Some(unknown) = only_modes
+        .iter()
+        .find(|m| !CONFIGS.iter().any(|c| c.0 == m.as_str()))
+    {
+        anyhow::bail!(
+            "--modes: no configuration {unknown:?} (there are {})",
+            CONFIGS.map(|c| c.0).join(", ")
+        );
+    }
+    Ok(CONFIGS
+        .into_iter()
+        .filter(|c| {
+            !rays_only
+                && (only_modes.is_empty()
+                    || c.0 == "wavefront"
+                    || only_modes.iter().any(|m| m == c.0))
+        })
+        .collect())
+}
+
 fn bench_scene(
     name: &str,
     scene: Scene,
@@ -263,62 +338,7 @@ fn bench_scene(
     let backend = LocalBackend::new(prepared.bvh.clone());
     let mut modes = Vec::new();
     let mut images = Vec::new();
-    let all_configs = [
-        (
-            "classic",
-            Mode::Classic,
-            Traversal::PerRay,
-            ClusterPolicy::Always,
-        ),
-        (
-            "wavefront",
-            Mode::Wavefront,
-            Traversal::PerRay,
-            ClusterPolicy::Always,
-        ),
-        (
-            "clustered",
-            Mode::Clustered,
-            Traversal::PerRay,
-            ClusterPolicy::Always,
-        ),
-        (
-            "clustered-stream",
-            Mode::Clustered,
-            Traversal::Stream,
-            ClusterPolicy::Always,
-        ),
-        (
-            "clustered-auto",
-            Mode::Clustered,
-            Traversal::PerRay,
-            ClusterPolicy::Auto,
-        ),
-        (
-            "clustered-auto-stream",
-            Mode::Clustered,
-            Traversal::Stream,
-            ClusterPolicy::Auto,
-        ),
-    ];
-    if let Some(unknown) = only_modes
-        .iter()
-        .find(|m| !all_configs.iter().any(|c| c.0 == m.as_str()))
-    {
-        anyhow::bail!(
-            "--modes: no configuration {unknown:?} (there are {})",
-            all_configs.map(|c| c.0).join(", ")
-        );
-    }
-    let configs: Vec<_> = all_configs
-        .into_iter()
-        .filter(|c| {
-            !rays_only
-                && (only_modes.is_empty()
-                    || c.0 == "wavefront"
-                    || only_modes.iter().any(|m| m == c.0))
-        })
-        .collect();
+    let configs = configs(only_modes, rays_only)?;
     // Repeat round-robin over the configurations, so that a burst of load on the shared
     // machine hits them all alike; keep each configuration's run of median render time.
     let mut runs: Vec<Vec<render::RenderOutput>> = configs.iter().map(|_| Vec::new()).collect();
@@ -460,7 +480,7 @@ fn markdown(report: &BenchReport) -> String {
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
     }
-    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
+    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered last in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
     let cell = |v: Option<&Vec<f64>>| match v {
         Some(v) if !v.is_empty() => {
             let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
@@ -627,4 +647,32 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     crate::cli::write_text(&args.out.join("bench.md"), &md)?;
     println!("{md}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(c: &[Config]) -> Vec<&'static str> {
+        c.iter().map(|c| c.0).collect()
+    }
+
+    #[test]
+    fn modes_select_configurations_beside_the_wavefront_and_unknown_ones_are_refused() {
+        assert_eq!(configs(&[], false).expect("all").len(), CONFIGS.len());
+        assert!(configs(&[], true).expect("none").is_empty());
+        let only = [
+            "wavefront-again".to_string(),
+            "clustered-stream".to_string(),
+        ];
+        assert_eq!(
+            names(&configs(&only, false).expect("known names")),
+            ["wavefront", "clustered-stream", "wavefront-again"]
+        );
+        let err = configs(&["streamed".to_string()], false).expect_err("an unknown name");
+        assert!(
+            err.to_string().contains("no configuration \"streamed\""),
+            "{err}"
+        );
+    }
 }
