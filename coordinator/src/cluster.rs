@@ -135,9 +135,18 @@ pub const AUTO_MIN_RAYS: usize = 256 * 1024;
 /// about a thousand rays each, no longer make more than a few dozen clusters.
 pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 
-/// BVH size below which sorting is not expected to pay: such a tree stays in the caches
-/// whatever the ray order, and the sort is pure cost (the 10 k-triangle scene, 1 MB).
+/// BVH size below which sorting is not expected to pay for clusters traced ray by ray: such
+/// a tree stays in the caches whatever the ray order, and the sort is pure cost (the
+/// 10 k-triangle scene, 1 MB).
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
+
+/// The same for clusters traced as streams, which also save the second-level cache's
+/// latency: on the 10 k-triangle scene (1 MB of BVH) sorted streams ran 1.12× [1.04, 1.39]
+/// the unsorted wavefront end to end in five paired rounds, and 1.03× [1.03, 1.35] in three
+/// the day before; on the Cornell box (36 triangles, a few kilobytes) they lost, 0.95×
+/// [0.81, 1.01] (BENCHMARKS.md, "Noise, denser batches, and streams on small trees"). The
+/// threshold lies between the two, at twice a core's first-level data cache.
+pub const AUTO_MIN_STREAM_BVH_BYTES: usize = 64 << 10;
 
 /// Whether to sort `rays` rays over a BVH of `bvh_bytes` for clusters traced by
 /// `traversal`, and why. Ray by ray, camera rays are never sorted by the automatic policy:
@@ -152,8 +161,11 @@ pub fn decide(
 ) -> (bool, &'static str) {
     match (policy, traversal) {
         (ClusterPolicy::Always, _) => (true, "policy always"),
-        (ClusterPolicy::Auto, _) if bvh_bytes < AUTO_MIN_BVH_BYTES => {
+        (ClusterPolicy::Auto, Traversal::PerRay) if bvh_bytes < AUTO_MIN_BVH_BYTES => {
             (false, "the BVH fits in cache: sorting only costs")
+        }
+        (ClusterPolicy::Auto, Traversal::Stream) if bvh_bytes < AUTO_MIN_STREAM_BVH_BYTES => {
+            (false, "the BVH fits in the nearest caches: a stream has nothing to share")
         }
         (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => {
             (false, "too few rays to fill a stream's clusters")
@@ -405,21 +417,28 @@ mod tests {
     #[test]
     fn auto_policy_sorts_only_many_rays_over_a_large_bvh() {
         use Traversal::{PerRay, Stream};
-        let (big, small) = (1 << 30, 1 << 20);
+        // A BVH larger than the caches, one of the 10 k-triangle scene's size, one of a few
+        // dozen triangles.
+        let (big, mid, tiny) = (1 << 30, 1 << 20, 4 << 10);
         for t in [PerRay, Stream] {
             assert!(decide(ClusterPolicy::Always, true, 10, 10, t).0);
             assert!(!decide(ClusterPolicy::Auto, false, 1000, big, t).0);
-            assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, small, t).0);
-            assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, small, t).0);
+            assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, tiny, t).0);
+            assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, tiny, t).0);
             assert!(decide(ClusterPolicy::Auto, false, 1 << 20, big, t).0);
         }
-        // Ray by ray: never camera rays, nor depths of fewer than 256 Ki rays.
+        // Ray by ray: never camera rays, nor depths of fewer than 256 Ki rays, nor a BVH
+        // that fits in the caches.
         assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, big, PerRay).0);
         assert!(!decide(ClusterPolicy::Auto, false, 100_000, big, PerRay).0);
-        // As streams: camera rays and depths down to 32 Ki rays.
+        assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, mid, PerRay).0);
+        // As streams: camera rays and depths down to 32 Ki rays, over any BVH beyond the
+        // first-level caches.
         assert!(decide(ClusterPolicy::Auto, true, 1 << 20, big, Stream).0);
         assert!(decide(ClusterPolicy::Auto, false, 80_000, big, Stream).0);
         assert!(!decide(ClusterPolicy::Auto, false, 20_000, big, Stream).0);
+        assert!(decide(ClusterPolicy::Auto, true, 1 << 20, mid, Stream).0);
+        assert!(decide(ClusterPolicy::Auto, false, 80_000, mid, Stream).0);
     }
 
     #[test]
