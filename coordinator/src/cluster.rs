@@ -164,9 +164,10 @@ pub fn decide(
         (ClusterPolicy::Auto, Traversal::PerRay) if bvh_bytes < AUTO_MIN_BVH_BYTES => {
             (false, "the BVH fits in cache: sorting only costs")
         }
-        (ClusterPolicy::Auto, Traversal::Stream) if bvh_bytes < AUTO_MIN_STREAM_BVH_BYTES => {
-            (false, "the BVH fits in the nearest caches: a stream has nothing to share")
-        }
+        (ClusterPolicy::Auto, Traversal::Stream) if bvh_bytes < AUTO_MIN_STREAM_BVH_BYTES => (
+            false,
+            "the BVH fits in the nearest caches: a stream has nothing to share",
+        ),
         (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => {
             (false, "too few rays to fill a stream's clusters")
         }
@@ -224,18 +225,52 @@ pub fn morton3(x: u32, y: u32, z: u32) -> u64 {
 
 /// The cluster key of `ray` for scene bounds `(lo, hi)`.
 pub fn key(ray: &Ray, lo: Vec3, hi: Vec3, params: &ClusterParams) -> u64 {
-    let n = params.dir_bins;
-    let uv = octahedral(ray.dir);
-    let bx = ((uv.x * n as f32) as u32).min(n - 1);
-    let by = ((uv.y * n as f32) as u32).min(n - 1);
-    let dir_bin = u64::from(by * n + bx);
-    let cells = 1u32 << params.origin_level;
-    let rel = ((ray.origin - lo) / (hi - lo).max(Vec3::splat(1e-30))).clamp(Vec3::ZERO, Vec3::ONE);
-    let q = |c: f32| ((c * cells as f32) as u32).min(cells - 1);
-    let cell = morton3(q(rel.x), q(rel.y), q(rel.z));
-    match params.order {
-        KeyOrder::Direction => dir_bin << (3 * params.origin_level) | cell,
-        KeyOrder::Origin => cell << dir_bits(params) | dir_bin,
+    KeySpace::new(lo, hi, params).key(ray)
+}
+
+/// What the keys of one clustering share, computed once rather than per ray.
+struct KeySpace {
+    lo: Vec3,
+    /// Origin cells per scene unit, per axis.
+    scale: Vec3,
+    cells: u32,
+    dir_bins: u32,
+    /// Shift of the major half of the key.
+    major_shift: u32,
+    order: KeyOrder,
+}
+
+impl KeySpace {
+    fn new(lo: Vec3, hi: Vec3, params: &ClusterParams) -> KeySpace {
+        let cells = 1u32 << params.origin_level;
+        KeySpace {
+            lo,
+            scale: cells as f32 / (hi - lo).max(Vec3::splat(1e-30)),
+            cells,
+            dir_bins: params.dir_bins,
+            major_shift: match params.order {
+                KeyOrder::Direction => 3 * params.origin_level,
+                KeyOrder::Origin => dir_bits(params),
+            },
+            order: params.order,
+        }
+    }
+
+    #[inline]
+    fn key(&self, ray: &Ray) -> u64 {
+        let n = self.dir_bins;
+        let uv = octahedral(ray.dir);
+        let bx = ((uv.x * n as f32) as u32).min(n - 1);
+        let by = ((uv.y * n as f32) as u32).min(n - 1);
+        let dir_bin = u64::from(by * n + bx);
+        // `as u32` saturates: origins outside the box (and NaN) fall into the border cells.
+        let c = (ray.origin - self.lo) * self.scale;
+        let q = |c: f32| (c as u32).min(self.cells - 1);
+        let cell = morton3(q(c.x), q(c.y), q(c.z));
+        match self.order {
+            KeyOrder::Direction => dir_bin << self.major_shift | cell,
+            KeyOrder::Origin => cell << self.major_shift | dir_bin,
+        }
     }
 }
 
@@ -250,25 +285,25 @@ pub fn key_bits(params: &ClusterParams) -> u32 {
     dir_bits(params) + 3 * params.origin_level
 }
 
-/// Sorts `(key, id)` pairs by key with an LSD radix sort over the low `bits` bits; stable,
-/// so equal keys keep their ids' input order.
-pub fn radix_sort(pairs: &mut Vec<(u64, u32)>, bits: u32) {
-    let mut tmp = vec![(0u64, 0u32); pairs.len()];
+/// Sorts `v` by `key` with an LSD radix sort over the low `bits` bits of the key (8-bit
+/// digits); stable, so equal keys keep their input order.
+pub fn radix_sort_by<T: Copy + Default>(v: &mut Vec<T>, bits: u32, key: impl Fn(&T) -> u64) {
+    let mut tmp = vec![T::default(); v.len()];
     let mut shift = 0;
     while shift < bits {
         let mut counts = [0usize; 257];
-        for &(k, _) in pairs.iter() {
-            counts[((k >> shift) & 0xff) as usize + 1] += 1;
+        for x in v.iter() {
+            counts[((key(x) >> shift) & 0xff) as usize + 1] += 1;
         }
         for i in 0..256 {
             counts[i + 1] += counts[i];
         }
-        for &p in pairs.iter() {
-            let d = ((p.0 >> shift) & 0xff) as usize;
-            tmp[counts[d]] = p;
+        for &x in v.iter() {
+            let d = ((key(&x) >> shift) & 0xff) as usize;
+            tmp[counts[d]] = x;
             counts[d] += 1;
         }
-        std::mem::swap(pairs, &mut tmp);
+        std::mem::swap(v, &mut tmp);
         shift += 8;
     }
 }
@@ -281,27 +316,44 @@ pub fn cluster(
     hi: Vec3,
     params: &ClusterParams,
 ) -> Clustering {
-    // Keys in parallel (a pure map, so the result does not depend on the threads).
+    let bits = key_bits(params);
+    let space = KeySpace::new(lo, hi, params);
+    let (min, max) = (params.min_size.max(1), params.max_size.max(1));
+    // Keys in parallel (a pure map, so the result does not depend on the threads). A key of
+    // at most 32 bits travels with its ray id in one word, `key << 32 | id`: half the bytes
+    // of a (key, id) pair for the sort to move.
+    if bits <= 32 {
+        let mut packed: Vec<u64> = ids
+            .par_iter()
+            .with_min_len(4096)
+            .map(|&id| space.key(&rays[id as usize]) << 32 | u64::from(id))
+            .collect();
+        radix_sort_by(&mut packed, bits, |&p| p >> 32);
+        let order = packed.iter().map(|&p| p as u32).collect();
+        let clusters = cut(packed.len(), |i| packed[i] >> 32, min, max);
+        return Clustering { order, clusters };
+    }
     let mut pairs: Vec<(u64, u32)> = ids
         .par_iter()
         .with_min_len(4096)
-        .map(|&id| (key(&rays[id as usize], lo, hi, params), id))
+        .map(|&id| (space.key(&rays[id as usize]), id))
         .collect();
-    radix_sort(&mut pairs, key_bits(params));
-    let order: Vec<u32> = pairs.iter().map(|&(_, id)| id).collect();
-    let clusters = cut(&pairs, params.min_size.max(1), params.max_size.max(1));
+    radix_sort_by(&mut pairs, bits, |p| p.0);
+    let order = pairs.iter().map(|&(_, id)| id).collect();
+    let clusters = cut(pairs.len(), |i| pairs[i].0, min, max);
     Clustering { order, clusters }
 }
 
-/// Cuts sorted pairs into clusters: equal-key runs, split above `max`, merged below `min`.
-fn cut(pairs: &[(u64, u32)], min: u32, max: u32) -> Vec<Cluster> {
+/// Cuts `n` sorted keys (`key(i)` the i-th) into clusters: equal-key runs, split above
+/// `max`, merged below `min`.
+fn cut(n: usize, key: impl Fn(usize) -> u64, min: u32, max: u32) -> Vec<Cluster> {
     let mut clusters = Vec::new();
     let mut start = 0usize;
     let mut open: Option<Cluster> = None;
-    while start < pairs.len() {
-        let k = pairs[start].0;
+    while start < n {
+        let k = key(start);
         let mut end = start + 1;
-        while end < pairs.len() && pairs[end].0 == k {
+        while end < n && key(end) == k {
             end += 1;
         }
         // A run becomes one or more pieces of at most `max`.
@@ -364,15 +416,24 @@ mod tests {
     fn clustering_is_a_permutation_with_sorted_keys_and_sizes_in_bounds() {
         let rays = pseudo_rays(20_000);
         let ids: Vec<u32> = (0..rays.len() as u32).rev().collect();
-        let params = ClusterParams {
-            dir_bins: 8,
-            origin_level: 2,
-            min_size: 16,
-            max_size: 64,
-            auto_size: false,
-            order: KeyOrder::Direction,
-        };
-        let c = cluster(&rays, &ids, Vec3::splat(-1.0), Vec3::ONE, &params);
+        // Keys of 12 bits (packed with their ids in one word) and of 36 (in pairs).
+        for (dir_bins, origin_level) in [(8, 2), (4096, 4)] {
+            let params = ClusterParams {
+                dir_bins,
+                origin_level,
+                min_size: 16,
+                max_size: 64,
+                auto_size: false,
+                order: KeyOrder::Direction,
+            };
+            assert_eq!(key_bits(&params) > 32, dir_bins == 4096);
+            check_clustering(&rays, &ids, &params);
+        }
+    }
+
+    fn check_clustering(rays: &[Ray], ids: &[u32], params: &ClusterParams) {
+        let params = *params;
+        let c = cluster(rays, ids, Vec3::splat(-1.0), Vec3::ONE, &params);
         let mut seen = c.order.clone();
         seen.sort_unstable();
         assert_eq!(seen, (0..rays.len() as u32).collect::<Vec<_>>());
@@ -476,8 +537,18 @@ mod tests {
             .collect();
         let mut expected = pairs.clone();
         expected.sort_by_key(|p| p.0);
-        radix_sort(&mut pairs, 17);
+        radix_sort_by(&mut pairs, 17, |p| p.0);
         assert_eq!(pairs, expected);
+        // Packed words, sorted by their high half only: stable, so ids keep their order.
+        let mut packed: Vec<u64> = pairs
+            .iter()
+            .rev()
+            .map(|p| p.0 << 32 | u64::from(p.1))
+            .collect();
+        let mut expected = packed.clone();
+        expected.sort_by_key(|p| p >> 32);
+        radix_sort_by(&mut packed, 17, |&p| p >> 32);
+        assert_eq!(packed, expected);
     }
 
     #[test]
