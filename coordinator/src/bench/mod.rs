@@ -252,9 +252,10 @@ pub fn utc_date() -> String {
 /// A benchmark configuration: label, mode, traversal, sorting policy.
 type Config = (&'static str, Mode, Traversal, ClusterPolicy);
 
-/// Every configuration, in the order each round runs them. The last is the unsorted
-/// wavefront again: its paired ratio to the first run of the round is the noise of two
-/// identical renders a few seconds apart, against which the other ratios are read.
+/// Every configuration, in the order of the first round (each later round starts one
+/// further on). The last is the unsorted wavefront again: its paired ratio to the
+/// wavefront of the same round is the noise of two identical renders a few seconds apart,
+/// against which the other ratios are read.
 const CONFIGS: [Config; 7] = [
     (
         "classic",
@@ -342,8 +343,13 @@ fn bench_scene(
     // Repeat round-robin over the configurations, so that a burst of load on the shared
     // machine hits them all alike; keep each configuration's run of median render time.
     let mut runs: Vec<Vec<render::RenderOutput>> = configs.iter().map(|_| Vec::new()).collect();
-    for _ in 0..repeat.max(1) {
-        for (k, &(label, mode, traversal, cluster_policy)) in configs.iter().enumerate() {
+    // Each round starts one configuration later than the one before. When the wavefront
+    // always went first, the same wavefront later in the round was faster in six of seven
+    // runs (`wavefront-again` medians 0.96–1.07× end to end, 2026-12-16), a bias in favour
+    // of every other configuration; now no configuration always takes that place.
+    for round in 0..repeat.max(1) {
+        for k in (0..configs.len()).map(|i| (i + round) % configs.len()) {
+            let (label, mode, traversal, cluster_policy) = configs[k];
             let s = RenderSettings {
                 mode,
                 traversal,
@@ -480,7 +486,7 @@ fn markdown(report: &BenchReport) -> String {
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
     }
-    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered last in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
+    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered again in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
     let cell = |v: Option<&Vec<f64>>| match v {
         Some(v) if !v.is_empty() => {
             let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
