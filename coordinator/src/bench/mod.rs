@@ -344,9 +344,9 @@ fn bench_scene(
     // machine hits them all alike; keep each configuration's run of median render time.
     let mut runs: Vec<Vec<render::RenderOutput>> = configs.iter().map(|_| Vec::new()).collect();
     // Each round starts one configuration later than the one before. When the wavefront
-    // always went first, the same wavefront later in the round was faster in six of seven
-    // runs (`wavefront-again` medians 0.96–1.07× end to end, 2026-12-16), a bias in favour
-    // of every other configuration; now no configuration always takes that place.
+    // always went first, the same wavefront later in the round was faster in seven of nine
+    // scene runs (`wavefront-again` medians 0.88–1.07× end to end, 2026-12-16), a bias in
+    // favour of every other configuration; now no configuration always takes that place.
     for round in 0..repeat.max(1) {
         for k in (0..configs.len()).map(|i| (i + round) % configs.len()) {
             let (label, mode, traversal, cluster_policy) = configs[k];
