@@ -141,11 +141,12 @@ pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
 
 /// The same for clusters traced as streams, which also save the second-level cache's
-/// latency: on the 10 k-triangle scene (1 MB of BVH) sorted streams ran 1.12× [1.04, 1.39]
-/// the unsorted wavefront end to end in five paired rounds, and 1.03× [1.03, 1.35] in three
-/// the day before; on the Cornell box (36 triangles, a few kilobytes) they lost, 0.95×
-/// [0.81, 1.01] (BENCHMARKS.md, "Noise, denser batches, and streams on small trees"). The
-/// threshold lies between the two, at twice a core's first-level data cache.
+/// latency. On the 10 k-triangle scene (1 MB of BVH) sorted streams traced 1.14–1.30× as
+/// fast as the unsorted wavefront in the runs of 2026-12-14 and -16, and end to end, where
+/// the sort nearly eats that, their medians were 0.99–1.12×. On the Cornell box (36
+/// triangles, a few kilobytes) they were 0.89–1.12× end to end, below 1 in three runs of
+/// four (BENCHMARKS.md, "Noise, denser batches, and streams on small trees"). The threshold
+/// lies between the two, at twice a core's first-level data cache.
 pub const AUTO_MIN_STREAM_BVH_BYTES: usize = 64 << 10;
 
 /// Whether to sort `rays` rays over a BVH of `bvh_bytes` for clusters traced by
