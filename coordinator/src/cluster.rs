@@ -320,29 +320,44 @@ pub fn cluster(
     let bits = key_bits(params);
     let space = KeySpace::new(lo, hi, params);
     let (min, max) = (params.min_size.max(1), params.max_size.max(1));
-    // Keys in parallel (a pure map, so the result does not depend on the threads). A key of
-    // at most 32 bits travels with its ray id in one word, `key << 32 | id`: half the bytes
-    // of a (key, id) pair for the sort to move.
+    // A key of at most 32 bits travels with its ray id in one word, `key << 32 | id`: half
+    // the bytes of a (key, id) pair for the sort to move.
+    let key = |id: u32| space.key(&rays[id as usize]);
     if bits <= 32 {
-        let mut packed: Vec<u64> = ids
-            .par_iter()
-            .with_min_len(4096)
-            .map(|&id| space.key(&rays[id as usize]) << 32 | u64::from(id))
-            .collect();
-        radix_sort_by(&mut packed, bits, |&p| p >> 32);
-        let order = packed.iter().map(|&p| p as u32).collect();
-        let clusters = cut(packed.len(), |i| packed[i] >> 32, min, max);
-        return Clustering { order, clusters };
+        sort_and_cut(
+            ids,
+            bits,
+            (min, max),
+            |id| key(id) << 32 | u64::from(id),
+            |&p| p >> 32,
+            |&p| p as u32,
+        )
+    } else {
+        sort_and_cut(ids, bits, (min, max), |id| (key(id), id), |p| p.0, |p| p.1)
     }
-    let mut pairs: Vec<(u64, u32)> = ids
+}
+
+/// Makes one sort item per id (`make`, in parallel: a pure map, so the result does not
+/// depend on the threads), radix-sorts them by their `key` of `bits` bits and cuts the
+/// sorted keys into clusters of `(min, max)` size.
+fn sort_and_cut<T: Copy + Default + Send>(
+    ids: &[u32],
+    bits: u32,
+    (min, max): (u32, u32),
+    make: impl Fn(u32) -> T + Sync + Send,
+    key: impl Fn(&T) -> u64,
+    id: impl Fn(&T) -> u32,
+) -> Clustering {
+    let mut items: Vec<T> = ids
         .par_iter()
         .with_min_len(4096)
-        .map(|&id| (space.key(&rays[id as usize]), id))
+        .map(|&i| make(i))
         .collect();
-    radix_sort_by(&mut pairs, bits, |p| p.0);
-    let order = pairs.iter().map(|&(_, id)| id).collect();
-    let clusters = cut(pairs.len(), |i| pairs[i].0, min, max);
-    Clustering { order, clusters }
+    radix_sort_by(&mut items, bits, &key);
+    Clustering {
+        order: items.iter().map(id).collect(),
+        clusters: cut(items.len(), |i| key(&items[i]), min, max),
+    }
 }
 
 /// Cuts `n` sorted keys (`key(i)` the i-th) into clusters: equal-key runs, split above
@@ -433,15 +448,14 @@ mod tests {
     }
 
     fn check_clustering(rays: &[Ray], ids: &[u32], params: &ClusterParams) {
-        let params = *params;
-        let c = cluster(rays, ids, Vec3::splat(-1.0), Vec3::ONE, &params);
+        let c = cluster(rays, ids, Vec3::splat(-1.0), Vec3::ONE, params);
         let mut seen = c.order.clone();
         seen.sort_unstable();
         assert_eq!(seen, (0..rays.len() as u32).collect::<Vec<_>>());
         let keys: Vec<u64> = c
             .order
             .iter()
-            .map(|&i| key(&rays[i as usize], Vec3::splat(-1.0), Vec3::ONE, &params))
+            .map(|&i| key(&rays[i as usize], Vec3::splat(-1.0), Vec3::ONE, params))
             .collect();
         assert!(keys.windows(2).all(|w| w[0] <= w[1]));
         let mut next = 0;
