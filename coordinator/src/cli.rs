@@ -342,7 +342,7 @@ fn is_loopback(addr: &str) -> bool {
 pub struct ClusterArgs {
     /// Clustering: solid angle ε of a direction bin, in steradians (default: chosen per depth
     /// from its ray count, about 1024 rays per key; 0.8 when only --cluster-cell is given).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_solid_angle)]
     pub cluster_eps: Option<f32>,
     /// Clustering: origin cells per axis as a power of two (Morton level; default: chosen per
     /// depth with ε, 2 when only --cluster-eps is given).
@@ -389,6 +389,15 @@ impl Default for TraversalArg {
 
 fn parse_aov(s: &str) -> std::result::Result<Aov, String> {
     Aov::parse(s).ok_or_else(|| format!("expected albedo, normal or depth, got '{s}'"))
+}
+
+fn parse_solid_angle(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!(
+            "expected a solid angle in steradians, finite and above 0 (4π covers the sphere), got '{s}'"
+        )),
+    }
 }
 
 fn parse_traversal(s: &str) -> std::result::Result<TraversalArg, String> {

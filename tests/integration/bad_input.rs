@@ -210,19 +210,25 @@ fn bad_settings_are_refused_before_rendering() {
     let c = Case::new("settings");
     let scene = repo_root().join("scenes/cornell-box.gltf");
     let output = c.dir.join("out.exr");
-    for args in [
-        vec!["--background", "1,2"],
-        vec!["--spp", "0"],
-        vec!["--camera", "5"],
-        vec!["--threads", "0"],
+    for (args, named) in [
+        (vec!["--background", "1,2"], "background"),
+        (vec!["--spp", "0"], "spp"),
+        (vec!["--camera", "5"], "camera"),
+        (vec!["--threads", "0"], "threads"),
+        (vec!["--cluster-eps=-1"], "cluster-eps"),
+        (vec!["--cluster-eps", "nan"], "cluster-eps"),
+        (vec!["--cluster-eps", "0"], "cluster-eps"),
+        (vec!["--cluster-cell", "11"], "cluster-cell 11"),
+        (vec!["--cluster-max", "0"], "cluster-max 0"),
+        (
+            vec!["--cluster-min", "512", "--cluster-max", "256"],
+            "cluster-min 512",
+        ),
     ] {
         let out = render(&scene, &output, &args);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{args:?} accepted");
-        assert!(
-            stderr.contains(args[0].trim_start_matches('-')) || stderr.contains(args[0]),
-            "{args:?}: {stderr}"
-        );
+        assert!(stderr.contains(named), "{args:?}: {stderr}");
         assert!(!output.exists());
     }
 }

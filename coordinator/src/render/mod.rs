@@ -234,13 +234,25 @@ impl RenderSettings {
                 scene.cameras.len()
             ));
         }
-        if self.cluster.dir_bins == 0
-            || self.cluster.origin_level > 10
-            || self.cluster.max_size == 0
-        {
-            return bad(
-                "cluster parameters: direction bins >= 1, origin level <= 10, max size >= 1".into(),
-            );
+        // With at most 10 origin levels and 4096² direction bins a key fits in 54 bits.
+        let c = &self.cluster;
+        if c.origin_level > 10 {
+            return bad(format!(
+                "--cluster-cell {} must be at most 10 (2^10 origin cells per axis)",
+                c.origin_level
+            ));
+        }
+        if c.max_size == 0 || c.min_size > c.max_size {
+            return bad(format!(
+                "--cluster-max {} must be at least 1 and at least --cluster-min {}",
+                c.max_size, c.min_size
+            ));
+        }
+        if c.dir_bins == 0 || c.dir_bins > 1 << 12 {
+            return bad(format!(
+                "the direction grid of {} bins a side must have 1 to 4096",
+                c.dir_bins
+            ));
         }
         if let Some(r) = scene.relative_resolution()
             && r > MIN_RELATIVE_RESOLUTION
