@@ -17,7 +17,7 @@ use obvhs::{BvhBuildParams, triangle::Triangle};
 mod stream;
 mod wide;
 
-pub use stream::{SOLO_BELOW, StreamScratch};
+pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch};
 
 use crate::ray::{Hit, NO_HIT, Ray};
 use wide::{Node4, PreparedRay, WIDEN};
@@ -196,72 +196,93 @@ impl Bvh {
             return;
         }
         // The root is inner node 0.
-        let mut stack = NodeStack::new();
-        self.descend(&PreparedRay::new(ray), 0, &mut stack, counters, stop, best);
+        let mut d = Descent::new();
+        d.start(0);
+        let pr = PreparedRay::new(ray);
+        while self.step(&pr, &mut d, counters, &stop, best) {}
     }
 
-    /// Depth-first traversal of the subtree under inner node `root`, nearest child first,
-    /// improving `best`; `stop(best, prim)` ends it after a hit. Ray-stream traversal hands
-    /// its rays here once few of them share a subtree.
+    /// Advances the depth-first descent `d` (nearest child first, improving `best`) by one
+    /// node or leaf; false once it is done, or when `stop(best, prim)` ends it after a hit.
+    /// Ray-stream traversal hands its rays to such descents once few of them share a
+    /// subtree, and advances several at once (see `stream.rs`).
     #[inline(always)]
-    fn descend(
+    fn step(
         &self,
         pr: &PreparedRay,
-        root: u32,
-        stack: &mut NodeStack,
+        d: &mut Descent,
         counters: &mut TraceCounters,
         stop: impl Fn(&Hit, u32) -> bool,
         best: &mut Hit,
-    ) {
-        stack.clear();
-        // (child, leaf count)
-        let mut current = (root, 0u16);
-        loop {
-            let (child, count) = current;
-            if count > 0 {
-                let first = child as usize;
-                for i in first..first + count as usize {
-                    counters.tri_tests += 1;
-                    let [p0, p1, p2] = self.tris[i];
-                    if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
-                        let prim = self.prim_ids[i];
-                        if t < best.t || prim < best.prim {
-                            *best = Hit { t, prim, u, v };
-                            if stop(best, prim) {
-                                return;
-                            }
+    ) -> bool {
+        let (child, count) = d.current;
+        if count > 0 {
+            let first = child as usize;
+            for i in first..first + count as usize {
+                counters.tri_tests += 1;
+                let [p0, p1, p2] = self.tris[i];
+                if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
+                    let prim = self.prim_ids[i];
+                    if t < best.t || prim < best.prim {
+                        *best = Hit { t, prim, u, v };
+                        if stop(best, prim) {
+                            return false;
                         }
                     }
                 }
-            } else {
-                let node = &self.nodes[child as usize];
-                counters.node_fetches += 1;
-                counters.node_tests += u64::from(node.valid.count_ones());
-                let (mask, t0) = pr.enter4(node, best.t);
-                if mask != 0 {
-                    let nears = t0.to_array();
-                    let (order, n) = wide::lanes_by(mask, nears);
-                    for &lane in order[1..n].iter().rev() {
-                        stack.push((node.child[lane], node.count[lane], nears[lane]));
-                    }
-                    current = (node.child[order[0]], node.count[order[0]]);
-                    continue;
-                }
             }
-            // Pop the next subtree that can still hold a hit no farther than the best one.
-            loop {
-                match stack.pop() {
-                    // The same error margin as the node test: a near distance computed a few
-                    // ulps too far must not cull a hit at the best distance.
-                    Some((next, count, near)) if near <= best.t * WIDEN => {
-                        current = (next, count);
-                        break;
-                    }
-                    Some(_) => {}
-                    None => return,
+        } else {
+            let node = &self.nodes[child as usize];
+            counters.node_fetches += 1;
+            counters.node_tests += u64::from(node.valid.count_ones());
+            let (mask, t0) = pr.enter4(node, best.t);
+            if mask != 0 {
+                let nears = t0.to_array();
+                let (order, n) = wide::lanes_by(mask, nears);
+                for &lane in order[1..n].iter().rev() {
+                    d.stack
+                        .push((node.child[lane], node.count[lane], nears[lane]));
                 }
+                d.current = (node.child[order[0]], node.count[order[0]]);
+                return true;
             }
         }
+        // Pop the next subtree that can still hold a hit no farther than the best one.
+        loop {
+            match d.stack.pop() {
+                // The same error margin as the node test: a near distance computed a few
+                // ulps too far must not cull a hit at the best distance.
+                Some((next, count, near)) if near <= best.t * WIDEN => {
+                    d.current = (next, count);
+                    return true;
+                }
+                Some(_) => {}
+                None => return false,
+            }
+        }
+    }
+}
+
+/// One ray's depth-first descent in progress: the subtree to visit next and the stack of
+/// those left for later.
+pub(crate) struct Descent {
+    /// (child, leaf count) of the next visit.
+    current: (u32, u16),
+    stack: NodeStack,
+}
+
+impl Descent {
+    pub(crate) fn new() -> Self {
+        Descent {
+            current: (0, 0),
+            stack: NodeStack::new(),
+        }
+    }
+
+    /// Starts a descent of the subtree under inner node `root`.
+    pub(crate) fn start(&mut self, root: u32) {
+        self.stack.clear();
+        self.current = (root, 0);
     }
 }
 

@@ -18,13 +18,18 @@
 //!   traversal culls what it pops (on the 5 M-triangle benchmark scene's depth-1 rays this
 //!   took node tests per ray from 65.1 to 59.4, against 57.8 per ray).
 //! - A subtree reached by fewer than [`StreamScratch::solo_below`] rays is handed to per-ray
-//!   traversal, one ray after another: below that the list bookkeeping costs more than the
-//!   shared fetches save, and each ray visits the subtree nearest child first by its own
-//!   entry distances. The subtree's nodes are then likely still in cache for the next ray.
+//!   traversal: below that the list bookkeeping costs more than the shared fetches save, and
+//!   each ray visits the subtree nearest child first by its own entry distances. The
+//!   subtree's nodes are then likely still in cache for the next ray.
+//!
+//! Per-ray descents wait on memory at every node, one miss after another. So the stream keeps
+//! [`StreamScratch::interleave`] handed-over rays descending at once and advances them in
+//! turn, one node each, which lets their misses overlap; a new hand-off waits for a free
+//! slot, and the stream goes on meanwhile.
 
 use glam::Vec3;
 
-use super::{Bvh, NodeStack, PreparedRay, TraceCounters, WIDEN, wide};
+use super::{Bvh, Descent, PreparedRay, TraceCounters, WIDEN, wide};
 use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -39,10 +44,15 @@ pub struct StreamScratch {
     nears: Vec<[f32; 4]>,
     /// (child, leaf count, list start, list length)
     stack: Vec<(u32, u16, u32, u32)>,
-    /// The per-ray traversal stack of rays that leave the stream.
-    ray_stack: NodeStack,
+    /// The per-ray descents of rays that left the stream, advanced in turn.
+    descents: Vec<Descent>,
+    /// The ray (index into `prepared` and `best`) of each descent, or `None` when it is free.
+    slot_rays: Vec<Option<u32>>,
     /// Below this many rays in a subtree the stream hands each of them to per-ray traversal.
     pub solo_below: usize,
+    /// How many handed-over rays descend at once, one node each in turn, so that their
+    /// cache misses overlap; 1 traces each to its end before the stream goes on.
+    pub interleave: usize,
 }
 
 /// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
@@ -51,6 +61,12 @@ pub struct StreamScratch {
 /// thresholds up to 64 were within noise of 8, which keeps the most fetches shared
 /// (BENCHMARKS.md, `bench --solo-sweep`).
 pub const SOLO_BELOW: usize = 8;
+
+/// The default [`StreamScratch::interleave`]: on 1 M depth-1 rays of the 5 M-triangle
+/// benchmark scene, streams handing over 4 rays at once traced 1.16-1.27 times as fast as
+/// streams handing them over one by one, in each of three rounds (2 at once: 1.13-1.26, 8:
+/// 1.07-1.22; `bench --interleave-sweep`, BENCHMARKS.md), with 1-3 % more node tests.
+pub const INTERLEAVE: usize = 4;
 
 /// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
 /// since entry distances are never negative.
@@ -77,8 +93,10 @@ impl Default for StreamScratch {
             masks: Vec::new(),
             nears: Vec::new(),
             stack: Vec::new(),
-            ray_stack: NodeStack::new(),
+            descents: Vec::new(),
+            slot_rays: Vec::new(),
             solo_below: SOLO_BELOW,
+            interleave: INTERLEAVE,
         }
     }
 }
@@ -144,6 +162,11 @@ impl Bvh {
             return;
         }
         let solo = s.solo_below;
+        let slots = s.interleave.max(1);
+        s.slot_rays.clear();
+        s.slot_rays.resize(slots, None);
+        s.descents
+            .resize_with(slots.max(s.descents.len()), Descent::new);
         s.arena.extend((0..n as u32).map(|i| (i, 0.0)));
         s.stack.push((0, 0, 0, n as u32));
         while let Some((child, count, start, len)) = s.stack.pop() {
@@ -179,17 +202,14 @@ impl Bvh {
                     let Some(i) = s.live(k) else {
                         continue;
                     };
-                    let best = &mut s.best[i];
-                    self.descend(
-                        &s.prepared[i],
-                        child,
-                        &mut s.ray_stack,
-                        counters,
-                        |_, _| any_hit,
-                        best,
-                    );
-                    if any_hit && best.prim != NO_HIT {
-                        best.t = FINISHED;
+                    let slot = match s.slot_rays.iter().position(Option::is_none) {
+                        Some(free) => free,
+                        None => self.advance(s, counters, any_hit, true),
+                    };
+                    s.descents[slot].start(child);
+                    s.slot_rays[slot] = Some(i as u32);
+                    if slots == 1 {
+                        self.advance(s, counters, any_hit, false);
                     }
                 }
                 continue;
@@ -231,6 +251,43 @@ impl Bvh {
                     list_start as u32,
                     list_len as u32,
                 ));
+            }
+        }
+        self.advance(s, counters, any_hit, false);
+    }
+
+    /// Advances the handed-over descents in turn, one node or leaf each, until one ends
+    /// (`until_one`; its slot is returned) or until all have. A ray may be in a descent while
+    /// the stream, or another of its descents, tests it elsewhere: each reads and improves the
+    /// same best hit, and the exact tests make the closest hit independent of that order.
+    fn advance(
+        &self,
+        s: &mut StreamScratch,
+        counters: &mut TraceCounters,
+        any_hit: bool,
+        until_one: bool,
+    ) -> usize {
+        loop {
+            let (mut freed, mut busy) = (None, false);
+            for (slot, (ray, d)) in s.slot_rays.iter_mut().zip(&mut s.descents).enumerate() {
+                let Some(i) = *ray else {
+                    continue;
+                };
+                let (i, best) = (i as usize, &mut s.best[i as usize]);
+                if self.step(&s.prepared[i], d, counters, |_, _| any_hit, best) {
+                    busy = true;
+                    continue;
+                }
+                if any_hit && best.prim != NO_HIT {
+                    best.t = FINISHED;
+                }
+                *ray = None;
+                freed = Some(slot);
+            }
+            match freed {
+                Some(slot) if until_one => return slot,
+                _ if !busy => return freed.unwrap_or(0),
+                _ => {}
             }
         }
     }
@@ -278,7 +335,7 @@ mod tests {
     }
 
     /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
-    /// thresholds: closest hits and occlusion of the stream equal the per-ray ones.
+    /// thresholds and one to four descents at once: closest hits and occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
@@ -286,8 +343,10 @@ mod tests {
         let mut scratch = StreamScratch::default();
         let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
         for seed in 0..4u64 {
-            // A pure stream, the default hand-off, a late one, and per-ray from the root.
+            // A pure stream, the default hand-off, a late one, and per-ray from the root,
+            // with handed-over rays traced one by one or several at once.
             scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX][seed as usize];
+            scratch.interleave = [1, INTERLEAVE, 1, 3][seed as usize];
             let rays = hard_rays(&scene, 250_000, seed);
             for (c, chunk) in (0..rays.len() as u32)
                 .collect::<Vec<_>>()

@@ -17,7 +17,7 @@ use clustrace_common::ray::{Ray, spawn_ray};
 use clustrace_common::rng::PathKey;
 use clustrace_common::sampling::{Frame, cosine_hemisphere};
 
-use clustrace_common::bvh::StreamScratch;
+use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, StreamScratch};
 use clustrace_common::ray::Hit;
 
 use crate::cluster::{self, ClusterParams};
@@ -63,6 +63,8 @@ pub struct SoloRun {
     pub round: usize,
     /// [`StreamScratch::solo_below`].
     pub solo_below: usize,
+    /// [`StreamScratch::interleave`].
+    pub interleave: usize,
     pub mrays_per_s: f64,
     /// Against unsorted per-ray traversal of the same rays, traced just before in the round.
     pub against_unsorted: f64,
@@ -78,9 +80,12 @@ pub struct Options {
     pub dump: Option<std::path::PathBuf>,
     /// Hand-off thresholds to sweep.
     pub solo_sweep: Vec<usize>,
+    /// Numbers of handed-over descents at once to sweep, with each hand-off threshold.
+    pub interleave_sweep: Vec<usize>,
 }
 
-/// Traces `clustering`'s clusters of `rays` as streams with each threshold of `solos`,
+/// Traces `clustering`'s clusters of `rays` as streams with each threshold of `solos` and
+/// each number of descents at once of `interleaves` (either may be empty: its default),
 /// three rounds, each round starting with unsorted per-ray traversal as its yardstick.
 fn sweep_solo(
     prepared: &Prepared,
@@ -88,11 +93,21 @@ fn sweep_solo(
     clustering: &cluster::Clustering,
     hits: &mut [Hit],
     solos: &[usize],
+    interleaves: &[usize],
 ) -> Vec<SoloRun> {
     let mut runs = Vec::new();
-    if solos.is_empty() {
+    if solos.is_empty() && interleaves.is_empty() {
         return runs;
     }
+    let or_default = |v: &[usize], d: usize| if v.is_empty() { vec![d] } else { v.to_vec() };
+    let settings: Vec<(usize, usize)> = or_default(solos, SOLO_BELOW)
+        .into_iter()
+        .flat_map(|solo| {
+            or_default(interleaves, INTERLEAVE)
+                .into_iter()
+                .map(move |k| (solo, k))
+        })
+        .collect();
     let n = rays.len().max(1) as f64;
     let mut scratch = StreamScratch::default();
     for round in 0..3 {
@@ -102,19 +117,21 @@ fn sweep_solo(
             std::hint::black_box(prepared.bvh.closest(r, &mut c));
         }
         let unsorted = mrays_per_s(rays.len(), start);
-        for &solo in solos {
+        for &(solo, interleave) in &settings {
             scratch.solo_below = solo;
+            scratch.interleave = interleave;
             let mut c = TraceCounters::default();
             let start = Instant::now();
             trace_streams(prepared, rays, clustering, hits, &mut c, &mut scratch);
             let v = mrays_per_s(rays.len(), start);
             eprintln!(
-                "bench: solo sweep round {round}: below {solo}: {v:.3} Mrays/s, {:.2}x unsorted",
+                "bench: solo sweep round {round}: below {solo}, {interleave} at once: {v:.3} Mrays/s, {:.2}x unsorted",
                 v / unsorted
             );
             runs.push(SoloRun {
                 round,
                 solo_below: solo,
+                interleave,
                 mrays_per_s: v,
                 against_unsorted: v / unsorted,
                 node_tests_per_ray: c.node_tests as f64 / n,
@@ -285,7 +302,14 @@ pub fn compare(
         &mut scratch,
     );
     let sorted_stream = mrays_per_s(rays.len(), start);
-    let solo_sweep = sweep_solo(prepared, &rays, &clustering, &mut hits, &options.solo_sweep);
+    let solo_sweep = sweep_solo(
+        prepared,
+        &rays,
+        &clustering,
+        &mut hits,
+        &options.solo_sweep,
+        &options.interleave_sweep,
+    );
     let n = rays.len().max(1) as f64;
     Ok(LayoutResult {
         sorted_per_ray_mrays_per_s: sorted_per_ray,

@@ -104,6 +104,10 @@ pub struct BenchArgs {
     /// against unsorted per-ray traversal of the same round.
     #[arg(long, value_delimiter = ',')]
     pub solo_sweep: Vec<usize>,
+    /// With --solo-sweep (or alone, at the default hand-off): also sweep how many
+    /// handed-over rays descend at once (1: one after another).
+    #[arg(long, value_delimiter = ',')]
+    pub interleave_sweep: Vec<usize>,
     /// Instead: in process against a local farm of 1 and 2 worker processes (farm.json,
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
@@ -467,14 +471,15 @@ fn markdown(report: &BenchReport) -> String {
         .iter()
         .any(|s| !s.layouts.solo_sweep.is_empty())
     {
-        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal of the same round:\n\n| scene | round | hand-off below | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|\n");
+        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal of the same round:\n\n| scene | round | hand-off below | descents at once | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
         for s in &report.scenes {
             for r in &s.layouts.solo_sweep {
                 md.push_str(&format!(
-                    "| {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
+                    "| {} | {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
                     s.scene,
                     r.round,
                     r.solo_below,
+                    r.interleave,
                     r.mrays_per_s,
                     r.against_unsorted,
                     r.node_tests_per_ray,
@@ -629,6 +634,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     rays: layout_rays,
                     dump: args.dump_rays.clone(),
                     solo_sweep: args.solo_sweep.clone(),
+                    interleave_sweep: args.interleave_sweep.clone(),
                 },
             )
         })?;
