@@ -182,6 +182,57 @@ impl Bvh {
         best.prim != NO_HIT
     }
 
+    /// Closest hits of `rays`, each traced alone as by [`Bvh::closest`] but `at_once` of them
+    /// at a time, one node each in turn, so that their cache misses overlap: the same
+    /// memory-level parallelism the streams' hand-off uses, without any sorting or sharing.
+    /// The benchmark's yardstick for how much of the streams' gain that alone gives.
+    pub fn closest_interleaved(
+        &self,
+        rays: &[Ray],
+        out: &mut [Hit],
+        counters: &mut TraceCounters,
+        at_once: usize,
+    ) {
+        if self.nodes.is_empty() {
+            counters.rays += rays.len() as u64;
+            out[..rays.len()].fill(Hit::MISS);
+            return;
+        }
+        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
+        let mut next = 0;
+        loop {
+            while slots.len() < at_once.max(1) && next < rays.len() {
+                let r = &rays[next];
+                counters.rays += 1;
+                let mut d = Descent::new();
+                d.start(0);
+                let best = Hit {
+                    t: r.t_max,
+                    ..Hit::MISS
+                };
+                slots.push((next, PreparedRay::new(r), d, best));
+                next += 1;
+            }
+            if slots.is_empty() {
+                return;
+            }
+            let mut k = 0;
+            while k < slots.len() {
+                let (i, pr, d, best) = &mut slots[k];
+                if self.step(pr, d, counters, |_, _| false, best) {
+                    k += 1;
+                    continue;
+                }
+                out[*i] = if best.prim == NO_HIT {
+                    Hit::MISS
+                } else {
+                    *best
+                };
+                slots.swap_remove(k);
+            }
+        }
+    }
+
     /// Depth-first traversal, nearest child first; `stop(best, prim)` ends it after a hit.
     #[inline(always)]
     fn traverse(
@@ -321,6 +372,7 @@ mod tests {
         let bvh = Bvh::build(&scene.positions);
         let mut counters = TraceCounters::default();
         let n = 20_000u32;
+        let (mut rays, mut expects) = (Vec::new(), Vec::new());
         for i in 0..n {
             let k = PathKey::new(4, i, 0);
             let origin = Vec3::new(
@@ -352,8 +404,15 @@ mod tests {
                 expected.is_hit(),
                 "ray {i}"
             );
+            rays.push(ray);
+            expects.push(expected);
         }
         assert!(counters.node_tests > 0 && counters.tri_tests > 0);
+        for at_once in [1, 3, 4] {
+            let mut hits = vec![Hit::MISS; rays.len()];
+            bvh.closest_interleaved(&rays, &mut hits, &mut counters, at_once);
+            assert!(hits == expects, "{at_once} at once");
+        }
     }
 
     #[test]

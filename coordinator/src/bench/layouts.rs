@@ -39,6 +39,9 @@ pub struct LayoutResult {
     /// Rays whose hit distance differs between our traversal and the CWBVH's (obvhs culls
     /// with a strict `<` and no error margin, so grazing hits may differ).
     pub cwbvh_disagreements: usize,
+    /// Our BVH4, per ray, unsorted, [`INTERLEAVE`] rays descending at once (no sorting, no
+    /// sharing: only their cache misses overlap), Mrays/s.
+    pub interleaved_per_ray_mrays_per_s: f64,
     /// Our BVH4, per ray, the rays in cluster order (sorting alone), Mrays/s.
     pub sorted_per_ray_mrays_per_s: f64,
     /// Our BVH4, ray streams of the clusters, Mrays/s.
@@ -230,6 +233,12 @@ pub fn compare(
         .map(|r| prepared.bvh.closest(r, &mut counters).t)
         .collect();
     let ours_wide = mrays_per_s(rays.len(), start);
+    let mut hits = vec![Hit::MISS; rays.len()];
+    let start = Instant::now();
+    prepared
+        .bvh
+        .closest_interleaved(&rays, &mut hits, &mut TraceCounters::default(), INTERLEAVE);
+    let interleaved = mrays_per_s(rays.len(), start);
     if let Some(dir) = &options.dump {
         dump_rays(
             &dir.join(name),
@@ -291,7 +300,6 @@ pub fn compare(
     let sorted_per_ray = mrays_per_s(rays.len(), start);
     let mut stream_counters = TraceCounters::default();
     let mut scratch = StreamScratch::default();
-    let mut hits = vec![Hit::MISS; rays.len()];
     let start = Instant::now();
     trace_streams(
         prepared,
@@ -322,6 +330,7 @@ pub fn compare(
         solo_sweep,
         rays: rays.len(),
         ours_mrays_per_s: ours_wide,
+        interleaved_per_ray_mrays_per_s: interleaved,
         obvhs_bvh2_mrays_per_s: obvhs_bvh2,
         obvhs_cwbvh_mrays_per_s: obvhs_cwbvh,
         cwbvh_build_s,

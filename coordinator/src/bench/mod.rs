@@ -28,6 +28,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use clustrace_common::bvh::INTERLEAVE;
 use clustrace_common::procedural;
 use clustrace_common::scene::Scene;
 
@@ -449,16 +450,17 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
-    md.push_str("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    md.push_str(&format!("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | unsorted per-ray, {INTERLEAVE} at once, Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
     for s in &report.scenes {
         let l = &s.layouts;
         md.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} |\n",
+            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} |\n",
             s.scene,
             l.rays,
             l.clusters,
             l.cluster_s,
             l.ours_mrays_per_s,
+            l.interleaved_per_ray_mrays_per_s,
             l.sorted_per_ray_mrays_per_s,
             l.sorted_stream_mrays_per_s,
             l.per_ray_node_tests_per_ray,
