@@ -6,7 +6,7 @@
 //! remote farm backend; [`trace_cluster_closest`] and [`trace_cluster_occluded`] are the
 //! per-cluster routines that every implementation runs, so results are the same bits.
 
-use crate::bvh::{Bvh, StreamScratch, TraceCounters};
+use crate::bvh::{Bvh, INTERLEAVE, StreamScratch, TraceCounters};
 use crate::ray::{Hit, Ray};
 
 /// A cluster: a range of the order array, traced together as one task.
@@ -49,6 +49,8 @@ impl RemoteSplit {
 
 /// One set of rays of a batch: `rays[order[k]]` is traced into `out[k]`, cluster by cluster.
 pub struct TraceSet<'a, T> {
+    /// How its clusters are traversed.
+    pub traversal: Traversal,
     /// The rays, indexed by ray id.
     pub rays: &'a [Ray],
     /// Ray ids in trace order.
@@ -87,7 +89,6 @@ pub trait TraceBackend: Send + Sync {
     /// one barrier, instead of two. Returns the cost of each set.
     fn trace_batch(
         &self,
-        traversal: Traversal,
         closest: TraceSet<'_, Hit>,
         occluded: TraceSet<'_, bool>,
     ) -> Result<(SetCost, SetCost), TraceError>;
@@ -102,7 +103,8 @@ pub trait TraceBackend: Send + Sync {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Traversal {
-    /// Each ray from the root on its own.
+    /// Each ray from the root on its own (several descending at once, one node each in
+    /// turn, so that their cache misses overlap; they share nothing).
     PerRay,
     /// The cluster's rays as one stream: each node fetched once per cluster.
     Stream,
@@ -122,11 +124,7 @@ pub fn trace_cluster_closest(
     counters: &mut TraceCounters,
 ) {
     match traversal {
-        Traversal::PerRay => {
-            for (&id, hit) in ids.iter().zip(out.iter_mut()) {
-                *hit = bvh.closest(&rays[id as usize], counters);
-            }
-        }
+        Traversal::PerRay => bvh.closest_interleaved(rays, ids, out, counters, INTERLEAVE),
         Traversal::Stream => {
             SCRATCH.with_borrow_mut(|s| bvh.closest_stream(rays, ids, out, counters, s))
         }
@@ -143,11 +141,7 @@ pub fn trace_cluster_occluded(
     counters: &mut TraceCounters,
 ) {
     match traversal {
-        Traversal::PerRay => {
-            for (&id, blocked) in ids.iter().zip(out.iter_mut()) {
-                *blocked = bvh.occluded(&rays[id as usize], counters);
-            }
-        }
+        Traversal::PerRay => bvh.occluded_interleaved(rays, ids, out, counters, INTERLEAVE),
         Traversal::Stream => {
             SCRATCH.with_borrow_mut(|s| bvh.occluded_stream(rays, ids, out, counters, s))
         }

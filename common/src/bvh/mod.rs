@@ -182,53 +182,101 @@ impl Bvh {
         best.prim != NO_HIT
     }
 
-    /// Closest hits of `rays`, each traced alone as by [`Bvh::closest`] but `at_once` of them
-    /// at a time, one node each in turn, so that their cache misses overlap: the same
-    /// memory-level parallelism the streams' hand-off uses, without any sorting or sharing.
-    /// The benchmark's yardstick for how much of the streams' gain that alone gives.
+    /// Closest hits of the rays `ids` (indices into `rays`; `out[k]` receives the hit of
+    /// `rays[ids[k]]`), each traced alone from the root as by [`Bvh::closest`] but `at_once`
+    /// of them at a time, one node each in turn, so that their cache misses overlap: the
+    /// memory-level parallelism of the streams' hand-off, without any sharing.
     pub fn closest_interleaved(
         &self,
         rays: &[Ray],
+        ids: &[u32],
         out: &mut [Hit],
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
+        self.interleaved(rays, ids, counters, at_once, false, |k, best| {
+            out[k] = if best.prim == NO_HIT {
+                Hit::MISS
+            } else {
+                *best
+            };
+        });
+    }
+
+    /// Occlusion of the rays `ids`, as [`Bvh::occluded`] but `at_once` of them at a time (see
+    /// [`Bvh::closest_interleaved`]).
+    pub fn occluded_interleaved(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        out: &mut [bool],
+        counters: &mut TraceCounters,
+        at_once: usize,
+    ) {
+        self.interleaved(rays, ids, counters, at_once, true, |k, best| {
+            out[k] = best.prim != NO_HIT;
+        });
+    }
+
+    /// Traces the rays `ids` `at_once` at a time, calling `done(k, best)` as the ray of
+    /// `ids[k]` ends; `any_hit` ends a ray at its first hit.
+    fn interleaved(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        counters: &mut TraceCounters,
+        at_once: usize,
+        any_hit: bool,
+        mut done: impl FnMut(usize, &Hit),
+    ) {
+        counters.rays += ids.len() as u64;
         if self.nodes.is_empty() {
-            counters.rays += rays.len() as u64;
-            out[..rays.len()].fill(Hit::MISS);
+            (0..ids.len()).for_each(|k| done(k, &Hit::MISS));
             return;
         }
-        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
-        let mut next = 0;
-        loop {
-            while slots.len() < at_once.max(1) && next < rays.len() {
-                let r = &rays[next];
-                counters.rays += 1;
-                let mut d = Descent::new();
-                d.start(0);
-                let best = Hit {
-                    t: r.t_max,
-                    ..Hit::MISS
-                };
-                slots.push((next, PreparedRay::new(r), d, best));
-                next += 1;
-            }
-            if slots.is_empty() {
-                return;
-            }
-            let mut k = 0;
-            while k < slots.len() {
-                let (i, pr, d, best) = &mut slots[k];
-                if self.step(pr, d, counters, |_, _| false, best) {
-                    k += 1;
+        let begin = |k: usize, slot: &mut (usize, PreparedRay, Descent, Hit)| {
+            let r = &rays[ids[k] as usize];
+            slot.0 = k;
+            slot.1 = PreparedRay::new(r);
+            slot.2.start(0);
+            slot.3 = Hit {
+                t: r.t_max,
+                ..Hit::MISS
+            };
+        };
+        // Slots are refilled in place: a descent holds its whole stack.
+        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))
+            .map(|k| {
+                let mut slot = (
+                    0,
+                    PreparedRay::new(&rays[ids[k] as usize]),
+                    Descent::new(),
+                    Hit::MISS,
+                );
+                begin(k, &mut slot);
+                slot
+            })
+            .collect();
+        let mut next = slots.len();
+        let mut live = slots.len();
+        let mut active = vec![true; slots.len()];
+        while live > 0 {
+            for (slot, on) in slots.iter_mut().zip(active.iter_mut()) {
+                if !*on {
                     continue;
                 }
-                out[*i] = if best.prim == NO_HIT {
-                    Hit::MISS
+                let (k, pr, d, best) = slot;
+                if self.step(pr, d, counters, |_, _| any_hit, best) {
+                    continue;
+                }
+                done(*k, best);
+                if next < ids.len() {
+                    begin(next, slot);
+                    next += 1;
                 } else {
-                    *best
-                };
-                slots.swap_remove(k);
+                    *on = false;
+                    live -= 1;
+                }
             }
         }
     }
@@ -408,10 +456,15 @@ mod tests {
             expects.push(expected);
         }
         assert!(counters.node_tests > 0 && counters.tri_tests > 0);
+        let ids: Vec<u32> = (0..rays.len() as u32).collect();
         for at_once in [1, 3, 4] {
             let mut hits = vec![Hit::MISS; rays.len()];
-            bvh.closest_interleaved(&rays, &mut hits, &mut counters, at_once);
+            bvh.closest_interleaved(&rays, &ids, &mut hits, &mut counters, at_once);
             assert!(hits == expects, "{at_once} at once");
+            let mut blocked = vec![false; rays.len()];
+            bvh.occluded_interleaved(&rays, &ids, &mut blocked, &mut counters, at_once);
+            let expected: Vec<bool> = expects.iter().map(Hit::is_hit).collect();
+            assert!(blocked == expected, "{at_once} at once, occlusion");
         }
     }
 
