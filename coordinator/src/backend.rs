@@ -8,7 +8,6 @@ use rayon::prelude::*;
 
 use clustrace_common::bvh::{Bvh, TraceCounters};
 use clustrace_common::ray::Hit;
-use clustrace_common::trace::Traversal;
 use clustrace_common::trace::{
     Cluster, SetCost, TraceBackend, TraceError, TraceSet, trace_cluster_closest,
     trace_cluster_occluded,
@@ -73,7 +72,6 @@ impl TraceBackend for LocalBackend {
     /// The closest set, then the occluded set, each timed on its own.
     fn trace_batch(
         &self,
-        traversal: Traversal,
         closest: TraceSet<'_, Hit>,
         occluded: TraceSet<'_, bool>,
     ) -> Result<(SetCost, SetCost), TraceError> {
@@ -82,7 +80,9 @@ impl TraceBackend for LocalBackend {
             closest.order,
             closest.clusters,
             closest.out,
-            |ids, slot, c| trace_cluster_closest(&self.bvh, traversal, closest.rays, ids, slot, c),
+            |ids, slot, c| {
+                trace_cluster_closest(&self.bvh, closest.traversal, closest.rays, ids, slot, c)
+            },
         );
         let closest_cost = SetCost {
             counters,
@@ -94,7 +94,7 @@ impl TraceBackend for LocalBackend {
             occluded.clusters,
             occluded.out,
             |ids, slot, c| {
-                trace_cluster_occluded(&self.bvh, traversal, occluded.rays, ids, slot, c)
+                trace_cluster_occluded(&self.bvh, occluded.traversal, occluded.rays, ids, slot, c)
             },
         );
         let occluded_cost = SetCost {

@@ -128,11 +128,11 @@ pub const AUTO_MIN_RAYS: usize = 256 * 1024;
 
 /// The same for clusters traced as streams: sorted streams beat both the unsorted wavefront
 /// and unsorted streams down to the 80 k rays of the sphere scenes' depth 5 (1.15× and 1.32×
-/// the wavefront on 1 M and 5 M triangles, where unsorted streams were 0.88× and 0.92×), and
-/// on the 1 M scene's camera rays (5.91 against 4.44 M rays/s unsorted; 0.94× on 5 M, where
-/// depth 0 is a small share of the work). BENCHMARKS.md, "The automatic policy with
-/// streams". Below 80 k rays it is not measured: 32 Ki is where a depth's keys, sized to
-/// about a thousand rays each, no longer make more than a few dozen clusters.
+/// the wavefront on 1 M and 5 M triangles, where unsorted streams were 0.88× and 0.92×;
+/// BENCHMARKS.md, "The automatic policy with streams"). That was against the wavefront
+/// before its per-ray descents went four at once, and is not measured again per depth since.
+/// Below 80 k rays it is not measured: 32 Ki is where a depth's keys, sized to about a
+/// thousand rays each, no longer make more than a few dozen clusters.
 pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 
 /// BVH size below which sorting is not expected to pay for clusters traced ray by ray: such
@@ -140,50 +140,101 @@ pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 /// 10 k-triangle scene, 1 MB).
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
 
-/// The same for clusters traced as streams, which also save the second-level cache's
-/// latency. On the 10 k-triangle scene (1 MB of BVH) sorted streams traced 1.14–1.30× as
-/// fast as the unsorted wavefront in the runs of 2026-12-14 and -16, and end to end, where
-/// the sort nearly eats that, their medians were 0.99–1.12×. On the Cornell box (36
-/// triangles, a few kilobytes) they were 0.89–1.12× end to end, below 1 in three runs of
-/// four (BENCHMARKS.md, "Noise, denser batches, and streams on small trees"). The threshold
-/// lies between the two, at twice a core's first-level data cache.
-pub const AUTO_MIN_STREAM_BVH_BYTES: usize = 64 << 10;
+/// The same for clusters traced as streams. Against the unsorted wavefront, whose per-ray
+/// descents go four at once (2026-12-16, after that change): on the 10 k-triangle scene
+/// (1 MB of BVH) sorted streams were 0.92× end to end and unsorted streams 0.97× (depth 2:
+/// 0.79×), so such a tree is traced ray by ray, unsorted; on 1 M and 5 M triangles sorted
+/// streams were 1.26× and 1.20× (BENCHMARKS.md, "Four descents at once").
+pub const AUTO_MIN_STREAM_BVH_BYTES: usize = 8 << 20;
+
+/// BVH size below which unsorted streams beat per-ray descents: the whole tree sits in the
+/// first-level cache, and a stream tests each node against its rays in one tight loop. On
+/// the Cornell box (36 triangles, a few kilobytes) unsorted streams were 1.17× the unsorted
+/// wavefront end to end [1.04, 1.29] and sorted ones 0.99×; twice a core's first-level data
+/// cache.
+pub const AUTO_MAX_UNSORTED_STREAM_BVH_BYTES: usize = 64 << 10;
+
+/// What the automatic policy chose for one set of rays, and why.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Decision {
+    /// Whether the rays are sorted into clusters.
+    pub sort: bool,
+    /// How the clusters (or unsorted chunks) are traversed.
+    pub traversal: Traversal,
+    /// Why, for the statistics.
+    pub why: &'static str,
+}
 
 /// Whether to sort `rays` rays over a BVH of `bvh_bytes` for clusters traced by
-/// `traversal`, and why. Ray by ray, camera rays are never sorted by the automatic policy:
-/// generated in tile order they are coherent already, and sorting them lost (0.89× on the
-/// largest real model, BENCHMARKS.md); streams gain from sorting them.
+/// `traversal`, and how to traverse them. Camera rays are never sorted by the automatic
+/// policy: generated in tile order they are coherent already, and sorting them lost (0.89×
+/// on the largest real model ray by ray; as streams against the wavefront's four descents at
+/// once, the real model went from 0.94× to 0.99× end to end when its camera rays were left
+/// unsorted, BENCHMARKS.md). With streams the policy falls back to per-ray traversal
+/// wherever it does not sort, except over a tree small enough for the first-level cache.
 pub fn decide(
     policy: ClusterPolicy,
     camera_rays: bool,
     rays: usize,
     bvh_bytes: usize,
     traversal: Traversal,
-) -> (bool, &'static str) {
-    match (policy, traversal) {
-        (ClusterPolicy::Always, _) => (true, "policy always"),
-        (ClusterPolicy::Auto, Traversal::PerRay) if bvh_bytes < AUTO_MIN_BVH_BYTES => {
-            (false, "the BVH fits in cache: sorting only costs")
+) -> Decision {
+    let (sort, traversal, why) = match (policy, traversal) {
+        (ClusterPolicy::Always, t) => (true, t, "policy always"),
+        (ClusterPolicy::Auto, Traversal::PerRay) if bvh_bytes < AUTO_MIN_BVH_BYTES => (
+            false,
+            Traversal::PerRay,
+            "the BVH fits in cache: sorting only costs",
+        ),
+        (ClusterPolicy::Auto, Traversal::Stream)
+            if bvh_bytes < AUTO_MAX_UNSORTED_STREAM_BVH_BYTES =>
+        {
+            (
+                false,
+                Traversal::Stream,
+                "the BVH fits in the first-level cache: unsorted streams share all of it",
+            )
         }
         (ClusterPolicy::Auto, Traversal::Stream) if bvh_bytes < AUTO_MIN_STREAM_BVH_BYTES => (
             false,
-            "the BVH fits in the nearest caches: a stream has nothing to share",
+            Traversal::PerRay,
+            "the BVH fits in cache: per-ray descents beat streams, sorted or not",
         ),
-        (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => {
-            (false, "too few rays to fill a stream's clusters")
-        }
-        (ClusterPolicy::Auto, Traversal::Stream) => {
-            (true, "streams over a BVH larger than the caches")
-        }
-        (ClusterPolicy::Auto, Traversal::PerRay) if camera_rays => {
-            (false, "camera rays are coherent in tile order")
-        }
-        (ClusterPolicy::Auto, Traversal::PerRay) if rays < AUTO_MIN_RAYS => {
-            (false, "too few rays for coherent clusters")
-        }
-        (ClusterPolicy::Auto, Traversal::PerRay) => {
-            (true, "many rays over a BVH larger than the caches")
-        }
+        (ClusterPolicy::Auto, Traversal::Stream) if camera_rays => (
+            false,
+            Traversal::PerRay,
+            "camera rays are coherent in tile order: per-ray descents",
+        ),
+        (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => (
+            false,
+            Traversal::PerRay,
+            "too few rays to fill a stream's clusters",
+        ),
+        (ClusterPolicy::Auto, Traversal::Stream) => (
+            true,
+            Traversal::Stream,
+            "streams over a BVH larger than the caches",
+        ),
+        (ClusterPolicy::Auto, Traversal::PerRay) if camera_rays => (
+            false,
+            Traversal::PerRay,
+            "camera rays are coherent in tile order",
+        ),
+        (ClusterPolicy::Auto, Traversal::PerRay) if rays < AUTO_MIN_RAYS => (
+            false,
+            Traversal::PerRay,
+            "too few rays for coherent clusters",
+        ),
+        (ClusterPolicy::Auto, Traversal::PerRay) => (
+            true,
+            Traversal::PerRay,
+            "many rays over a BVH larger than the caches",
+        ),
+    };
+    Decision {
+        sort,
+        traversal,
+        why,
     }
 }
 
@@ -493,28 +544,40 @@ mod tests {
     #[test]
     fn auto_policy_sorts_only_many_rays_over_a_large_bvh() {
         use Traversal::{PerRay, Stream};
+        let sort = |camera, rays, bvh, t| decide(ClusterPolicy::Auto, camera, rays, bvh, t).sort;
+        let traversal =
+            |camera, rays, bvh, t| decide(ClusterPolicy::Auto, camera, rays, bvh, t).traversal;
         // A BVH larger than the caches, one of the 10 k-triangle scene's size, one of a few
         // dozen triangles.
         let (big, mid, tiny) = (1 << 30, 1 << 20, 4 << 10);
         for t in [PerRay, Stream] {
-            assert!(decide(ClusterPolicy::Always, true, 10, 10, t).0);
-            assert!(!decide(ClusterPolicy::Auto, false, 1000, big, t).0);
-            assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, tiny, t).0);
-            assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, tiny, t).0);
-            assert!(decide(ClusterPolicy::Auto, false, 1 << 20, big, t).0);
+            let always = decide(ClusterPolicy::Always, true, 10, 10, t);
+            assert!(always.sort && always.traversal == t);
+            assert!(!sort(false, 1000, big, t));
+            assert!(!sort(false, 1 << 20, tiny, t));
+            assert!(!sort(true, 1 << 20, tiny, t));
+            assert!(!sort(false, 1 << 20, mid, t));
+            assert!(sort(false, 1 << 20, big, t));
+            assert_eq!(traversal(false, 1 << 20, big, t), t);
         }
-        // Ray by ray: never camera rays, nor depths of fewer than 256 Ki rays, nor a BVH
-        // that fits in the caches.
-        assert!(!decide(ClusterPolicy::Auto, true, 1 << 20, big, PerRay).0);
-        assert!(!decide(ClusterPolicy::Auto, false, 100_000, big, PerRay).0);
-        assert!(!decide(ClusterPolicy::Auto, false, 1 << 20, mid, PerRay).0);
-        // As streams: camera rays and depths down to 32 Ki rays, over any BVH beyond the
-        // first-level caches.
-        assert!(decide(ClusterPolicy::Auto, true, 1 << 20, big, Stream).0);
-        assert!(decide(ClusterPolicy::Auto, false, 80_000, big, Stream).0);
-        assert!(!decide(ClusterPolicy::Auto, false, 20_000, big, Stream).0);
-        assert!(decide(ClusterPolicy::Auto, true, 1 << 20, mid, Stream).0);
-        assert!(decide(ClusterPolicy::Auto, false, 80_000, mid, Stream).0);
+        // Ray by ray: never camera rays, nor depths of fewer than 256 Ki rays; always ray by
+        // ray.
+        assert!(!sort(true, 1 << 20, big, PerRay));
+        assert!(!sort(false, 100_000, big, PerRay));
+        for bvh in [tiny, mid, big] {
+            assert_eq!(traversal(false, 1000, bvh, PerRay), PerRay);
+        }
+        // As streams: depths down to 32 Ki rays over a large BVH; camera rays, fewer rays,
+        // or a BVH that fits in cache fall back to per-ray traversal, except a tree small
+        // enough for the first-level cache, traced as unsorted streams.
+        assert!(!sort(true, 1 << 20, big, Stream));
+        assert_eq!(traversal(true, 1 << 20, big, Stream), PerRay);
+        assert!(sort(false, 80_000, big, Stream));
+        assert!(!sort(false, 20_000, big, Stream));
+        assert_eq!(traversal(false, 20_000, big, Stream), PerRay);
+        assert_eq!(traversal(false, 1 << 20, mid, Stream), PerRay);
+        assert_eq!(traversal(true, 1 << 20, mid, Stream), PerRay);
+        assert_eq!(traversal(false, 1 << 20, tiny, Stream), Stream);
     }
 
     #[test]

@@ -58,8 +58,9 @@ pub struct RayStats {
     pub cluster_s: f64,
     /// Seconds tracing.
     pub traverse_s: f64,
-    /// Whether the rays were sorted into clusters (clustered mode), and why, per pass.
-    pub sorted: Vec<(bool, String)>,
+    /// Whether the rays were sorted into clusters (clustered mode), how they were traversed,
+    /// and why, per pass.
+    pub sorted: Vec<(bool, clustrace_common::trace::Traversal, String)>,
     /// The key sizes the sorted passes used (direction bins, ε, origin level), per sorted
     /// pass: chosen per depth from its ray count unless fixed on the command line.
     pub cluster_params: Vec<crate::cluster::ClusterParams>,

@@ -171,3 +171,55 @@ fn passes_bound_the_paths_in_flight() {
         assert!(stats.totals.bytes_per_path_in_flight > 0.0);
     }
 }
+
+/// The automatic policy over a BVH larger than the caches mixes traversals within one
+/// render: camera rays and small depths unsorted ray by ray, large depths sorted into
+/// streams. The image is still the classic one, bit for bit.
+#[test]
+fn automatic_policy_mixing_per_ray_and_streams_is_bit_identical() {
+    let prepared = Prepared::new(procedural::cornell_spheres(150_000).to_scene());
+    assert!(
+        prepared.bvh.memory_bytes() >= clustrace_coordinator::cluster::AUTO_MIN_STREAM_BVH_BYTES,
+        "the scene must be large enough for the policy to sort"
+    );
+    let base = RenderSettings {
+        width: 128,
+        height: 128,
+        spp: 4,
+        ..RenderSettings::default()
+    };
+    let classic = render_film(
+        &prepared,
+        &RenderSettings {
+            mode: Mode::Classic,
+            ..base.clone()
+        },
+        2,
+    );
+    let auto = RenderSettings {
+        mode: Mode::Clustered,
+        traversal: Traversal::Stream,
+        cluster_policy: ClusterPolicy::Auto,
+        ..base.clone()
+    };
+    let (film, stats) = render_film(&prepared, &auto, 2);
+    assert_eq!(
+        bits(&film),
+        bits(&classic.0),
+        "auto policy differs from classic"
+    );
+    let choices: Vec<(bool, Traversal)> = stats
+        .depths
+        .iter()
+        .flat_map(|d| d.closest.sorted.iter().chain(&d.shadow.sorted))
+        .map(|(sort, traversal, _)| (*sort, *traversal))
+        .collect();
+    assert!(
+        choices.contains(&(false, Traversal::PerRay)),
+        "no depth fell back to per-ray traversal: {choices:?}"
+    );
+    assert!(
+        choices.contains(&(true, Traversal::Stream)),
+        "no depth was sorted into streams: {choices:?}"
+    );
+}

@@ -234,10 +234,15 @@ pub fn compare(
         .collect();
     let ours_wide = mrays_per_s(rays.len(), start);
     let mut hits = vec![Hit::MISS; rays.len()];
+    let ids: Vec<u32> = (0..rays.len() as u32).collect();
     let start = Instant::now();
-    prepared
-        .bvh
-        .closest_interleaved(&rays, &mut hits, &mut TraceCounters::default(), INTERLEAVE);
+    prepared.bvh.closest_interleaved(
+        &rays,
+        &ids,
+        &mut hits,
+        &mut TraceCounters::default(),
+        INTERLEAVE,
+    );
     let interleaved = mrays_per_s(rays.len(), start);
     if let Some(dir) = &options.dump {
         dump_rays(
@@ -283,7 +288,6 @@ pub fn compare(
     }
     let obvhs_bvh2 = mrays_per_s(rays.len(), start);
     // Sorting alone, then streams, on the same rays.
-    let ids: Vec<u32> = (0..rays.len() as u32).collect();
     let (lo, hi) = prepared.bounds;
     let start = Instant::now();
     let clustering = cluster::cluster(&rays, &ids, lo, hi, params);

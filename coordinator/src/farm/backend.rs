@@ -114,7 +114,6 @@ impl TraceBackend for RemoteBackend {
     /// sized by guided self-scheduling over the whole batch, so the smallest tasks come last.
     fn trace_batch(
         &self,
-        traversal: Traversal,
         closest: TraceSet<'_, Hit>,
         occluded: TraceSet<'_, bool>,
     ) -> Result<(SetCost, SetCost), TraceError> {
@@ -123,7 +122,7 @@ impl TraceBackend for RemoteBackend {
         }
         let t = Instant::now();
         let plan = self.farm.task_plan();
-        let traversal = match traversal {
+        let wire = |t: Traversal| match t {
             Traversal::PerRay => pb::Traversal::PerRay,
             Traversal::Stream => pb::Traversal::Stream,
         };
@@ -138,7 +137,7 @@ impl TraceBackend for RemoteBackend {
         let later = occluded.order.len();
         let mut tasks = task_specs(
             Kind::Closest,
-            traversal,
+            wire(closest.traversal),
             closest.rays,
             closest.order,
             closest.clusters,
@@ -147,7 +146,7 @@ impl TraceBackend for RemoteBackend {
         let closest_tasks = tasks.len();
         tasks.extend(task_specs(
             Kind::Occlusion,
-            traversal,
+            wire(occluded.traversal),
             occluded.rays,
             occluded.order,
             occluded.clusters,

@@ -49,41 +49,47 @@ struct StageContext<'a> {
     bvh_bytes: usize,
 }
 
-/// Puts the rays `ids` in trace order: clusters in clustered mode where the policy says
-/// sorting pays, path order in fixed chunks otherwise; records the decision.
+/// Puts the rays `ids` in trace order, and says how to traverse them: clusters in
+/// clustered mode where the policy says sorting pays, path order in fixed chunks otherwise;
+/// records the decision.
 fn order_rays(
     sc: &StageContext,
     camera_rays: bool,
     rays: &[Ray],
     ids: &[u32],
     stats: &mut RayStats,
-) -> Clustering {
+) -> (Clustering, Traversal) {
     let settings = sc.settings;
+    // Unclustered chunks are traced ray by ray.
+    let mut traversal = Traversal::PerRay;
     if settings.mode == Mode::Clustered {
-        let (sort, why) = cluster::decide(
+        let d = cluster::decide(
             settings.cluster_policy,
             camera_rays,
             ids.len(),
             sc.bvh_bytes,
             settings.traversal,
         );
-        stats.sorted.push((sort, why.to_string()));
-        if sort {
+        stats.sorted.push((d.sort, d.traversal, d.why.to_string()));
+        if d.sort {
             let params = settings.cluster.sized_for(ids.len());
             stats.cluster_params.push(params);
-            return cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &params);
+            let clustering = cluster::cluster(rays, ids, sc.bounds.0, sc.bounds.1, &params);
+            return (clustering, d.traversal);
         }
+        traversal = d.traversal;
     }
     // Unsorted, in path order: fixed chunks. A stream amortizes each node fetch over its
-    // rays, so clustered mode's streams take chunks of the largest cluster size.
-    let chunk = match (settings.mode, settings.traversal) {
-        (Mode::Clustered, Traversal::Stream) => settings.cluster.max_size.max(1),
-        _ => settings.chunk_size,
+    // rays, so streams take chunks of the largest cluster size.
+    let chunk = match traversal {
+        Traversal::Stream => settings.cluster.max_size.max(1),
+        Traversal::PerRay => settings.chunk_size,
     };
-    Clustering {
+    let clustering = Clustering {
         order: ids.to_vec(),
         clusters: cluster::chunks(ids.len(), chunk),
-    }
+    };
+    (clustering, traversal)
 }
 
 /// Orders one set of a batch, timing it into `stats`.
@@ -93,11 +99,11 @@ fn order_stage(
     rays: &[Ray],
     ids: &[u32],
     stats: &mut RayStats,
-) -> Clustering {
+) -> (Clustering, Traversal) {
     let t = Instant::now();
-    let clustering = order_rays(sc, camera_rays, rays, ids, stats);
+    let ordered = order_rays(sc, camera_rays, rays, ids, stats);
     stats.cluster_s += t.elapsed().as_secs_f64();
-    clustering
+    ordered
 }
 
 /// Scatters one set's results (in trace order) back by ray id into `out`, recording its
@@ -136,11 +142,6 @@ pub fn render_pass(
         bounds: facts.bounds,
         bvh_bytes: facts.bvh_bytes,
     };
-    // Clusters are traced as the settings say; unclustered chunks always ray by ray.
-    let traversal = match settings.mode {
-        Mode::Clustered => settings.traversal,
-        _ => Traversal::PerRay,
-    };
     let n = (range.end - range.start) as usize;
 
     // generate
@@ -170,8 +171,8 @@ pub fn render_pass(
     loop {
         // order + traverse, as one batch: this depth's rays and the previous depth's shadow
         // rays (they do not depend on each other), so a farm waits at one barrier per depth
-        let closest = if active.is_empty() {
-            Clustering::default()
+        let (closest, closest_traversal) = if active.is_empty() {
+            (Clustering::default(), Traversal::PerRay)
         } else {
             order_stage(
                 &sc,
@@ -181,7 +182,7 @@ pub fn render_pass(
                 &mut stats.depth(depth).closest,
             )
         };
-        let shadows = match depth.checked_sub(1) {
+        let (shadows, shadow_traversal) = match depth.checked_sub(1) {
             Some(previous) if !shadow_ids.is_empty() => order_stage(
                 &sc,
                 false,
@@ -189,7 +190,7 @@ pub fn render_pass(
                 &shadow_ids,
                 &mut stats.depth(previous).shadow,
             ),
-            _ => Clustering::default(),
+            _ => (Clustering::default(), Traversal::PerRay),
         };
         let mut sorted_hits = vec![Hit::MISS; closest.order.len()];
         let mut sorted_occluded = vec![false; shadows.order.len()];
@@ -197,14 +198,15 @@ pub fn render_pass(
             Default::default()
         } else {
             backend.trace_batch(
-                traversal,
                 TraceSet {
+                    traversal: closest_traversal,
                     rays: &rays,
                     order: &closest.order,
                     clusters: &closest.clusters,
                     out: &mut sorted_hits,
                 },
                 TraceSet {
+                    traversal: shadow_traversal,
                     rays: &shadow_rays,
                     order: &shadows.order,
                     clusters: &shadows.clusters,
