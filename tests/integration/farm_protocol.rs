@@ -427,3 +427,88 @@ fn expired_leases_are_cancelled_and_given_back_tasks_requeued() {
     assert_eq!((w.cancelled, w.tasks), (2, 1));
     assert!((w.wasted_s - 1.0).abs() < 1e-9, "{}", w.wasted_s);
 }
+
+/// Each set of a batch names its own traversal, as the automatic policy chooses it per set:
+/// the tasks of a per-ray closest set and of a stream occlusion set reach the worker saying
+/// so, and the exact answers make the batch's results.
+#[test]
+fn each_set_of_a_batch_travels_with_its_own_traversal() {
+    use clustrace_common::ray::Hit;
+    use clustrace_common::trace::{Cluster, TraceBackend, TraceSet, Traversal};
+    use clustrace_coordinator::farm::backend::RemoteBackend;
+
+    let s = server(FarmConfig::default());
+    let rays = test_rays(300);
+    let order: Vec<u32> = (0..rays.len() as u32).collect();
+    let farm = s.farm.clone();
+    let (rays_c, order_c) = (rays.clone(), order.clone());
+    let batch = std::thread::spawn(move || {
+        let backend = RemoteBackend::new(farm);
+        let clusters = [Cluster {
+            start: 0,
+            len: order_c.len() as u32,
+        }];
+        let mut hits = vec![Hit::MISS; order_c.len()];
+        let mut blocked = vec![false; order_c.len()];
+        backend
+            .trace_batch(
+                TraceSet {
+                    traversal: Traversal::PerRay,
+                    rays: &rays_c,
+                    order: &order_c,
+                    clusters: &clusters,
+                    out: &mut hits,
+                },
+                TraceSet {
+                    traversal: Traversal::Stream,
+                    rays: &rays_c,
+                    order: &order_c,
+                    clusters: &clusters,
+                    out: &mut blocked,
+                },
+            )
+            .map(|_| (hits, blocked))
+    });
+    let seen = s.rt.block_on(async {
+        let (tx, mut inbound) = ready_worker(&s, "mixed").await;
+        // However the batch is cut into tasks, answer until both sets' rays are traced.
+        let (mut seen, mut answered) = (Vec::new(), 0);
+        while answered < 2 * rays.len() {
+            let In::Task(task) = next(&mut inbound).await else {
+                panic!("expected a task")
+            };
+            let (kind, traversal) = match (task.kind(), task.traversal()) {
+                (pb::RayKind::Closest, t) => (clustrace_worker::RayKind::Closest, t),
+                (pb::RayKind::Occlusion, t) => (clustrace_worker::RayKind::Occlusion, t),
+                (other, _) => panic!("unexpected kind {other:?}"),
+            };
+            let ours = match traversal {
+                pb::Traversal::PerRay => Traversal::PerRay,
+                pb::Traversal::Stream => Traversal::Stream,
+            };
+            seen.push((task.kind(), traversal));
+            answered += task.cluster_sizes.iter().sum::<u32>() as usize;
+            let (packed, _) =
+                clustrace_worker::trace_packed(&s.bvh, kind, ours, &task.rays, &task.cluster_sizes)
+                    .expect("trace");
+            tx.send(result(task.lease, packed)).await.expect("send");
+        }
+        drop(tx);
+        while let Ok(Some(_)) = inbound.message().await {}
+        seen
+    });
+    let (hits, blocked) = batch.join().expect("batch thread").expect("batch");
+    assert!(
+        seen.contains(&(pb::RayKind::Closest, pb::Traversal::PerRay)),
+        "{seen:?}"
+    );
+    assert!(
+        seen.contains(&(pb::RayKind::Occlusion, pb::Traversal::Stream)),
+        "{seen:?}"
+    );
+    let mut c = TraceCounters::default();
+    for (k, r) in rays.iter().enumerate() {
+        assert_eq!(hits[k], s.bvh.closest(r, &mut c), "ray {k}");
+        assert_eq!(blocked[k], s.bvh.occluded(r, &mut c), "ray {k}");
+    }
+}
