@@ -236,22 +236,28 @@ impl Bvh {
             // Children's lists are appended farthest first along the cluster's mean
             // direction, so the nearest is on top of the stack and at the arena's end.
             let (lanes, m) = wide::lanes_by(entered, (-node.centre_dot(mean)).to_array());
+            // Each child's list is written without a branch per ray: every ray is written at
+            // the list's end, which moves on only for a ray that entered the child (which
+            // ray enters is close to a coin toss, so a branch would often be mispredicted).
+            let end = start + len;
+            s.arena.resize(end + m * len + 1, (0, 0.0));
+            let (parent, lists) = s.arena.split_at_mut(end);
+            let parent = &parent[start..];
+            let mut pos = 0;
             for &lane in &lanes[..m] {
-                let list_start = s.arena.len();
-                for k in 0..len {
-                    if s.masks[k] >> lane & 1 == 1 {
-                        let ray = s.arena[start + k].0;
-                        s.arena.push((ray, s.nears[k][lane]));
-                    }
+                let list_start = pos;
+                for ((&(ray, _), mask), near) in parent.iter().zip(&s.masks).zip(&s.nears) {
+                    lists[pos] = (ray, near[lane]);
+                    pos += usize::from(mask >> lane & 1);
                 }
-                let list_len = s.arena.len() - list_start;
                 s.stack.push((
                     node.child[lane],
                     node.count[lane],
-                    list_start as u32,
-                    list_len as u32,
+                    (end + list_start) as u32,
+                    (pos - list_start) as u32,
                 ));
             }
+            s.arena.truncate(end + pos);
         }
         self.advance(s, counters, any_hit, false);
     }
