@@ -6,6 +6,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use glam::Vec3;
 
 use obvhs::ray::{Ray as ObvhsRay, RayHit};
 use serde::Serialize;
@@ -58,6 +59,117 @@ pub struct LayoutResult {
     pub cluster_s: f64,
     /// The streams with each hand-off threshold of `--solo-sweep`, round by round.
     pub solo_sweep: Vec<SoloRun>,
+    /// What no order of these rays could beat.
+    pub bounds: Bounds,
+}
+
+/// Two bounds on what clustering could gain on the same rays, one thread.
+///
+/// - Hot caches: each ray traced twice in a row, and the second trace timed (the difference
+///   of the two loops), so every node and triangle it needs is in L1. That is per-ray
+///   traversal with no cache misses at all: a traversal that makes as many node tests
+///   (streams make slightly more) can only beat per-ray traversal by what it saves in misses.
+/// - Endpoint order: the rays sorted by the Morton code of their own closest hit point
+///   (misses last, by direction), which an origin-and-direction key can only approximate:
+///   rays that end in the same leaf are traced one after another, so the bottom levels a
+///   ray needs are most likely in cache, for per-ray traversal four at once and for streams
+///   of the clustering's mean cluster size.
+#[derive(Debug, Default, Serialize)]
+pub struct Bounds {
+    /// Per ray, one at a time, as `ours_mrays_per_s`, measured again just before the hot one.
+    pub cold_per_ray_mrays_per_s: f64,
+    /// Per ray, one at a time, the second of two traces of each ray.
+    pub hot_per_ray_mrays_per_s: f64,
+    /// The clustering's streams, as `sorted_stream_mrays_per_s`, measured again just before
+    /// the hot ones.
+    pub cold_stream_mrays_per_s: f64,
+    /// The clustering's streams, the second of two traces of each cluster (its working set,
+    /// about a megabyte, is then in L2 or L3, not all in L1).
+    pub hot_stream_mrays_per_s: f64,
+    /// Per ray, [`INTERLEAVE`] at once, the rays in endpoint order.
+    pub endpoint_interleaved_mrays_per_s: f64,
+    /// Streams of the mean cluster size, the rays in endpoint order.
+    pub endpoint_stream_mrays_per_s: f64,
+    /// Node fetches per ray of those streams.
+    pub endpoint_stream_node_fetches_per_ray: f64,
+}
+
+/// Measures [`Bounds`] on `rays`.
+fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -> Bounds {
+    let cluster_size = rays.len() / clustering.clusters.len().max(1);
+    let bvh = &prepared.bvh;
+    let mut c = TraceCounters::default();
+    let start = Instant::now();
+    let hits: Vec<Hit> = rays.iter().map(|r| bvh.closest(r, &mut c)).collect();
+    let once = start.elapsed().as_secs_f64();
+    let start = Instant::now();
+    for r in rays {
+        std::hint::black_box(bvh.closest(r, &mut c));
+        std::hint::black_box(bvh.closest(r, &mut c));
+    }
+    let twice = start.elapsed().as_secs_f64();
+    let n = rays.len();
+    let (lo, hi) = prepared.bounds;
+    let scale = Vec3::splat((1u32 << 21) as f32 - 1.0) / (hi - lo).max(Vec3::splat(1e-30));
+    let cell = |p: Vec3| {
+        let q = ((p - lo) * scale).clamp(Vec3::ZERO, Vec3::splat((1u32 << 21) as f32 - 1.0));
+        cluster::morton3(q.x as u32, q.y as u32, q.z as u32)
+    };
+    let mut order: Vec<(u64, u32)> = rays
+        .iter()
+        .zip(&hits)
+        .enumerate()
+        .map(|(i, (r, h))| {
+            let key = if h.is_hit() {
+                cell(r.origin + r.dir * h.t)
+            } else {
+                1 << 63 | cell(lo + (r.dir * 0.5 + 0.5) * (hi - lo))
+            };
+            (key, i as u32)
+        })
+        .collect();
+    order.sort_unstable();
+    let ids: Vec<u32> = order.into_iter().map(|(_, i)| i).collect();
+    let mut out = vec![Hit::MISS; n];
+    let start = Instant::now();
+    bvh.closest_interleaved(rays, &ids, &mut out, &mut c, INTERLEAVE);
+    let endpoint_interleaved = mrays_per_s(n, start);
+    let mut stream_counters = TraceCounters::default();
+    let mut scratch = StreamScratch::default();
+    let start = Instant::now();
+    for (chunk, out) in ids
+        .chunks(cluster_size.max(1))
+        .zip(out.chunks_mut(cluster_size.max(1)))
+    {
+        bvh.closest_stream(rays, chunk, out, &mut stream_counters, &mut scratch);
+    }
+    let endpoint_stream = mrays_per_s(n, start);
+    let mut clusters_once = |times: usize| {
+        let start = Instant::now();
+        for cl in &clustering.clusters {
+            let range = cl.start as usize..(cl.start + cl.len) as usize;
+            for _ in 0..times {
+                bvh.closest_stream(
+                    rays,
+                    &clustering.order[range.clone()],
+                    &mut out[range.clone()],
+                    &mut c,
+                    &mut scratch,
+                );
+            }
+        }
+        start.elapsed().as_secs_f64()
+    };
+    let (once_streams, twice_streams) = (clusters_once(1), clusters_once(2));
+    Bounds {
+        cold_stream_mrays_per_s: n as f64 / once_streams.max(1e-9) / 1e6,
+        hot_stream_mrays_per_s: n as f64 / (twice_streams - once_streams).max(1e-9) / 1e6,
+        cold_per_ray_mrays_per_s: n as f64 / once.max(1e-9) / 1e6,
+        hot_per_ray_mrays_per_s: n as f64 / (twice - once).max(1e-9) / 1e6,
+        endpoint_interleaved_mrays_per_s: endpoint_interleaved,
+        endpoint_stream_mrays_per_s: endpoint_stream,
+        endpoint_stream_node_fetches_per_ray: stream_counters.node_fetches as f64 / n.max(1) as f64,
+    }
 }
 
 /// One stream run of `--solo-sweep`.
@@ -323,7 +435,9 @@ pub fn compare(
         &options.interleave_sweep,
     );
     let n = rays.len().max(1) as f64;
+    let bounds = bounds(prepared, &rays, &clustering);
     Ok(LayoutResult {
+        bounds,
         sorted_per_ray_mrays_per_s: sorted_per_ray,
         sorted_stream_mrays_per_s: sorted_stream,
         clusters: clustering.clusters.len(),

@@ -468,6 +468,23 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
+    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`): per-ray traversal with hot caches (each ray traced twice in a row, the second trace timed) and the rays ordered by their own closest hit point:\n\n| scene | per-ray Mrays/s | per-ray, hot caches | hot / cold | streams Mrays/s | streams, hot caches | hot / cold | endpoint order, {INTERLEAVE} at once | endpoint order, streams | node fetches/ray, endpoint streams |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
+    for s in &report.scenes {
+        let b = &s.layouts.bounds;
+        md.push_str(&format!(
+            "| {} | {:.2} | {:.2} | {:.2}× | {:.2} | {:.2} | {:.2}× | {:.2} | {:.2} | {:.2} |\n",
+            s.scene,
+            b.cold_per_ray_mrays_per_s,
+            b.hot_per_ray_mrays_per_s,
+            b.hot_per_ray_mrays_per_s / b.cold_per_ray_mrays_per_s.max(1e-9),
+            b.cold_stream_mrays_per_s,
+            b.hot_stream_mrays_per_s,
+            b.hot_stream_mrays_per_s / b.cold_stream_mrays_per_s.max(1e-9),
+            b.endpoint_interleaved_mrays_per_s,
+            b.endpoint_stream_mrays_per_s,
+            b.endpoint_stream_node_fetches_per_ray
+        ));
+    }
     if report
         .scenes
         .iter()
