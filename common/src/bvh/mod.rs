@@ -234,8 +234,10 @@ impl Bvh {
             (0..ids.len()).for_each(|k| done(k, &Hit::MISS));
             return;
         }
+        // Gathered first, as a stream gathers its rays (see `stream.rs`).
+        let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
         let begin = |k: usize, slot: &mut (usize, PreparedRay, Descent, Hit)| {
-            let r = &rays[ids[k] as usize];
+            let r = &rays[k];
             slot.0 = k;
             slot.1 = PreparedRay::new(r);
             slot.2.start(0);
@@ -247,12 +249,7 @@ impl Bvh {
         // Slots are refilled in place: a descent holds its whole stack.
         let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))
             .map(|k| {
-                let mut slot = (
-                    0,
-                    PreparedRay::new(&rays[ids[k] as usize]),
-                    Descent::new(),
-                    Hit::MISS,
-                );
+                let mut slot = (0, PreparedRay::new(&rays[k]), Descent::new(), Hit::MISS);
                 begin(k, &mut slot);
                 slot
             })

@@ -34,6 +34,8 @@ use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
 pub struct StreamScratch {
+    /// The cluster's rays, copied in cluster order.
+    gathered: Vec<Ray>,
     prepared: Vec<PreparedRay>,
     best: Vec<Hit>,
     /// (ray, entry distance into the list's subtree) pairs.
@@ -87,6 +89,7 @@ impl StreamScratch {
 impl Default for StreamScratch {
     fn default() -> Self {
         StreamScratch {
+            gathered: Vec::new(),
             prepared: Vec::new(),
             best: Vec::new(),
             arena: Vec::new(),
@@ -149,8 +152,12 @@ impl Bvh {
         s.arena.clear();
         s.stack.clear();
         let mut mean = Vec3::ZERO;
-        for &id in ids {
-            let r = &rays[id as usize];
+        // The cluster's rays are gathered first, in a loop of nothing but loads: gathered by
+        // id from a large array, each is likely a cache miss, and only a short loop keeps
+        // many of those misses in flight at once.
+        s.gathered.clear();
+        s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
+        for r in &s.gathered {
             s.prepared.push(PreparedRay::new(r));
             s.best.push(Hit {
                 t: r.t_max,
