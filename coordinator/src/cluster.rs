@@ -140,18 +140,15 @@ pub const AUTO_MIN_STREAM_RAYS: usize = 32 * 1024;
 /// 10 k-triangle scene, 1 MB).
 pub const AUTO_MIN_BVH_BYTES: usize = 8 << 20;
 
-/// The same for clusters traced as streams. Against the unsorted wavefront, whose per-ray
-/// descents go four at once (2026-12-16, after that change): on the 10 k-triangle scene
-/// (1 MB of BVH) sorted streams were 0.92× end to end and unsorted streams 0.97× (depth 2:
-/// 0.79×), so such a tree is traced ray by ray, unsorted; on 1 M and 5 M triangles sorted
-/// streams were 1.26× and 1.20× (BENCHMARKS.md, "Four descents at once").
-pub const AUTO_MIN_STREAM_BVH_BYTES: usize = 8 << 20;
-
-/// BVH size below which unsorted streams beat per-ray descents: the whole tree sits in the
-/// first-level cache, and a stream tests each node against its rays in one tight loop. On
-/// the Cornell box (36 triangles, a few kilobytes) unsorted streams were 1.17× the unsorted
-/// wavefront end to end [1.04, 1.29] and sorted ones 0.99×; twice a core's first-level data
-/// cache.
+/// BVH size below which unsorted streams beat per-ray descents, and above which streams are
+/// sorted. Below it the whole tree sits in the first-level cache, and a stream tests each
+/// node against its rays in one tight loop: on the Cornell box (36 triangles, a few
+/// kilobytes) unsorted streams were 1.17× the unsorted wavefront end to end [1.04, 1.29] and
+/// sorted ones 0.99×; twice a core's first-level data cache. Above it, since streams gather
+/// their rays before tracing them, sorted streams beat the wavefront (per-ray descents four
+/// at once) on 10 k triangles (1 MB of BVH) too: 1.12× end to end [1.08, 1.15] in five
+/// rounds, where unsorted per-ray traversal was 0.99× (BENCHMARKS.md, "Gathering a
+/// cluster's rays first").
 pub const AUTO_MAX_UNSORTED_STREAM_BVH_BYTES: usize = 64 << 10;
 
 /// What the automatic policy chose for one set of rays, and why.
@@ -195,11 +192,6 @@ pub fn decide(
                 "the BVH fits in the first-level cache: unsorted streams share all of it",
             )
         }
-        (ClusterPolicy::Auto, Traversal::Stream) if bvh_bytes < AUTO_MIN_STREAM_BVH_BYTES => (
-            false,
-            Traversal::PerRay,
-            "the BVH fits in cache: per-ray descents beat streams, sorted or not",
-        ),
         (ClusterPolicy::Auto, Traversal::Stream) if camera_rays => (
             false,
             Traversal::PerRay,
@@ -213,7 +205,7 @@ pub fn decide(
         (ClusterPolicy::Auto, Traversal::Stream) => (
             true,
             Traversal::Stream,
-            "streams over a BVH larger than the caches",
+            "streams over a BVH larger than the first-level cache",
         ),
         (ClusterPolicy::Auto, Traversal::PerRay) if camera_rays => (
             false,
@@ -556,7 +548,6 @@ mod tests {
             assert!(!sort(false, 1000, big, t));
             assert!(!sort(false, 1 << 20, tiny, t));
             assert!(!sort(true, 1 << 20, tiny, t));
-            assert!(!sort(false, 1 << 20, mid, t));
             assert!(sort(false, 1 << 20, big, t));
             assert_eq!(traversal(false, 1 << 20, big, t), t);
         }
@@ -564,18 +555,20 @@ mod tests {
         // ray.
         assert!(!sort(true, 1 << 20, big, PerRay));
         assert!(!sort(false, 100_000, big, PerRay));
+        assert!(!sort(false, 1 << 20, mid, PerRay));
         for bvh in [tiny, mid, big] {
             assert_eq!(traversal(false, 1000, bvh, PerRay), PerRay);
         }
-        // As streams: depths down to 32 Ki rays over a large BVH; camera rays, fewer rays,
-        // or a BVH that fits in cache fall back to per-ray traversal, except a tree small
-        // enough for the first-level cache, traced as unsorted streams.
+        // As streams: depths down to 32 Ki rays over any BVH larger than the first-level
+        // cache; camera rays or fewer rays fall back to per-ray traversal; a tree small
+        // enough for the first-level cache is traced as unsorted streams.
         assert!(!sort(true, 1 << 20, big, Stream));
         assert_eq!(traversal(true, 1 << 20, big, Stream), PerRay);
         assert!(sort(false, 80_000, big, Stream));
         assert!(!sort(false, 20_000, big, Stream));
         assert_eq!(traversal(false, 20_000, big, Stream), PerRay);
-        assert_eq!(traversal(false, 1 << 20, mid, Stream), PerRay);
+        assert!(sort(false, 1 << 20, mid, Stream));
+        assert_eq!(traversal(false, 1 << 20, mid, Stream), Stream);
         assert_eq!(traversal(true, 1 << 20, mid, Stream), PerRay);
         assert_eq!(traversal(false, 1 << 20, tiny, Stream), Stream);
     }

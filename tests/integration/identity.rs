@@ -179,7 +179,8 @@ fn passes_bound_the_paths_in_flight() {
 fn automatic_policy_mixing_per_ray_and_streams_is_bit_identical() {
     let prepared = Prepared::new(procedural::cornell_spheres(150_000).to_scene());
     assert!(
-        prepared.bvh.memory_bytes() >= clustrace_coordinator::cluster::AUTO_MIN_STREAM_BVH_BYTES,
+        prepared.bvh.memory_bytes()
+            >= clustrace_coordinator::cluster::AUTO_MAX_UNSORTED_STREAM_BVH_BYTES,
         "the scene must be large enough for the policy to sort"
     );
     let base = RenderSettings {

@@ -63,52 +63,57 @@ pub struct LayoutResult {
     pub bounds: Bounds,
 }
 
-/// Two bounds on what clustering could gain on the same rays, one thread.
+/// Two bounds on what clustering could gain on the same rays, one thread, in rounds (the
+/// ratios that matter are those within a round, measured back to back).
 ///
-/// - Hot caches: each ray traced twice in a row, and the second trace timed (the difference
-///   of the two loops), so every node and triangle it needs is in L1. That is per-ray
+/// - Hot caches: each ray traced twice in a row, and the second trace timed, so every node
+///   and triangle it needs is in L1. That is per-ray
 ///   traversal with no cache misses at all: a traversal that makes as many node tests
 ///   (streams make slightly more) can only beat per-ray traversal by what it saves in misses.
+///   The same for each cluster's stream (whose working set, about a megabyte, is then in L2
+///   or L3, not all in L1).
 /// - Endpoint order: the rays sorted by the Morton code of their own closest hit point
-///   (misses last, by direction), which an origin-and-direction key can only approximate:
-///   rays that end in the same leaf are traced one after another, so the bottom levels a
-///   ray needs are most likely in cache, for per-ray traversal four at once and for streams
-///   of the clustering's mean cluster size.
+///   (misses last, by direction), which a key computed before tracing can only approximate:
+///   rays that end in the same leaf are traced one after another, so the bottom levels a ray
+///   needs are most likely in cache; for per-ray traversal four at once and for streams of
+///   the clustering's mean cluster size.
 #[derive(Debug, Default, Serialize)]
 pub struct Bounds {
-    /// Per ray, one at a time, as `ours_mrays_per_s`, measured again just before the hot one.
-    pub cold_per_ray_mrays_per_s: f64,
+    pub rounds: Vec<BoundsRound>,
+}
+
+/// One round of [`Bounds`] (M rays/s).
+#[derive(Debug, Default, Serialize)]
+pub struct BoundsRound {
+    /// Per ray, one at a time.
+    pub cold_per_ray: f64,
     /// Per ray, one at a time, the second of two traces of each ray.
-    pub hot_per_ray_mrays_per_s: f64,
-    /// The clustering's streams, as `sorted_stream_mrays_per_s`, measured again just before
-    /// the hot ones.
-    pub cold_stream_mrays_per_s: f64,
-    /// The clustering's streams, the second of two traces of each cluster (its working set,
-    /// about a megabyte, is then in L2 or L3, not all in L1).
-    pub hot_stream_mrays_per_s: f64,
+    pub hot_per_ray: f64,
+    /// Per ray, [`INTERLEAVE`] at once, unsorted.
+    pub unsorted_interleaved: f64,
     /// Per ray, [`INTERLEAVE`] at once, the rays in endpoint order.
-    pub endpoint_interleaved_mrays_per_s: f64,
+    pub endpoint_interleaved: f64,
+    /// The clustering's streams.
+    pub cold_stream: f64,
+    /// The clustering's streams, the second of two traces of each cluster.
+    pub hot_stream: f64,
     /// Streams of the mean cluster size, the rays in endpoint order.
-    pub endpoint_stream_mrays_per_s: f64,
+    pub endpoint_stream: f64,
     /// Node fetches per ray of those streams.
     pub endpoint_stream_node_fetches_per_ray: f64,
 }
 
-/// Measures [`Bounds`] on `rays`.
+/// Measures three rounds of [`Bounds`] on `rays`. The rays are first copied into endpoint
+/// order and into cluster order, so that the orders' rates are those of the traversal alone:
+/// gathering rays from a large array in another order costs a cache miss per ray, which a
+/// render pays in every mode that sorts (the renders' comparisons count it).
 fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -> Bounds {
-    let cluster_size = rays.len() / clustering.clusters.len().max(1);
+    let cluster_size = (rays.len() / clustering.clusters.len().max(1)).max(1);
     let bvh = &prepared.bvh;
-    let mut c = TraceCounters::default();
-    let start = Instant::now();
-    let hits: Vec<Hit> = rays.iter().map(|r| bvh.closest(r, &mut c)).collect();
-    let once = start.elapsed().as_secs_f64();
-    let start = Instant::now();
-    for r in rays {
-        std::hint::black_box(bvh.closest(r, &mut c));
-        std::hint::black_box(bvh.closest(r, &mut c));
-    }
-    let twice = start.elapsed().as_secs_f64();
     let n = rays.len();
+    let rate = |seconds: f64| n as f64 / seconds.max(1e-9) / 1e6;
+    let mut c = TraceCounters::default();
+    let hits: Vec<Hit> = rays.iter().map(|r| bvh.closest(r, &mut c)).collect();
     let (lo, hi) = prepared.bounds;
     let scale = Vec3::splat((1u32 << 21) as f32 - 1.0) / (hi - lo).max(Vec3::splat(1e-30));
     let cell = |p: Vec3| {
@@ -129,47 +134,68 @@ fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -
         })
         .collect();
     order.sort_unstable();
-    let ids: Vec<u32> = order.into_iter().map(|(_, i)| i).collect();
+    let by_end: Vec<Ray> = order.iter().map(|&(_, i)| rays[i as usize]).collect();
+    let by_cluster: Vec<Ray> = clustering.order.iter().map(|&i| rays[i as usize]).collect();
+    let seq: Vec<u32> = (0..n as u32).collect();
     let mut out = vec![Hit::MISS; n];
-    let start = Instant::now();
-    bvh.closest_interleaved(rays, &ids, &mut out, &mut c, INTERLEAVE);
-    let endpoint_interleaved = mrays_per_s(n, start);
-    let mut stream_counters = TraceCounters::default();
     let mut scratch = StreamScratch::default();
-    let start = Instant::now();
-    for (chunk, out) in ids
-        .chunks(cluster_size.max(1))
-        .zip(out.chunks_mut(cluster_size.max(1)))
-    {
-        bvh.closest_stream(rays, chunk, out, &mut stream_counters, &mut scratch);
-    }
-    let endpoint_stream = mrays_per_s(n, start);
-    let mut clusters_once = |times: usize| {
+    let time = |f: &mut dyn FnMut()| {
         let start = Instant::now();
-        for cl in &clustering.clusters {
-            let range = cl.start as usize..(cl.start + cl.len) as usize;
-            for _ in 0..times {
-                bvh.closest_stream(
-                    rays,
-                    &clustering.order[range.clone()],
-                    &mut out[range.clone()],
-                    &mut c,
-                    &mut scratch,
-                );
-            }
-        }
+        f();
         start.elapsed().as_secs_f64()
     };
-    let (once_streams, twice_streams) = (clusters_once(1), clusters_once(2));
-    Bounds {
-        cold_stream_mrays_per_s: n as f64 / once_streams.max(1e-9) / 1e6,
-        hot_stream_mrays_per_s: n as f64 / (twice_streams - once_streams).max(1e-9) / 1e6,
-        cold_per_ray_mrays_per_s: n as f64 / once.max(1e-9) / 1e6,
-        hot_per_ray_mrays_per_s: n as f64 / (twice - once).max(1e-9) / 1e6,
-        endpoint_interleaved_mrays_per_s: endpoint_interleaved,
-        endpoint_stream_mrays_per_s: endpoint_stream,
-        endpoint_stream_node_fetches_per_ray: stream_counters.node_fetches as f64 / n.max(1) as f64,
+    // What timing one trace costs, subtracted from the hot traces' sum.
+    let clock = time(&mut || {
+        for _ in 0..n {
+            std::hint::black_box(Instant::now().elapsed());
+        }
+    });
+    let mut rounds = Vec::new();
+    for _ in 0..3 {
+        let cold = time(&mut || {
+            for r in rays {
+                std::hint::black_box(bvh.closest(r, &mut c));
+            }
+        });
+        let mut hot = -clock;
+        for r in rays {
+            std::hint::black_box(bvh.closest(r, &mut c));
+            hot += time(&mut || {
+                std::hint::black_box(bvh.closest(r, &mut c));
+            });
+        }
+        let mut interleaved = |rays: &[Ray]| {
+            time(&mut || bvh.closest_interleaved(rays, &seq, &mut out, &mut c, INTERLEAVE))
+        };
+        let (unsorted_interleaved, endpoint_interleaved) =
+            (interleaved(rays), interleaved(&by_end));
+        let mut fetches = TraceCounters::default();
+        let endpoint_stream = time(&mut || {
+            for (ids, out) in seq.chunks(cluster_size).zip(out.chunks_mut(cluster_size)) {
+                bvh.closest_stream(&by_end, ids, out, &mut fetches, &mut scratch);
+            }
+        });
+        let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
+        for cl in &clustering.clusters {
+            let range = cl.start as usize..(cl.start + cl.len) as usize;
+            let (ids, out) = (&seq[range.clone()], &mut out[range]);
+            cold_stream +=
+                time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
+            hot_stream +=
+                time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
+        }
+        rounds.push(BoundsRound {
+            cold_per_ray: rate(cold),
+            hot_per_ray: rate(hot),
+            unsorted_interleaved: rate(unsorted_interleaved),
+            endpoint_interleaved: rate(endpoint_interleaved),
+            cold_stream: rate(cold_stream),
+            hot_stream: rate(hot_stream),
+            endpoint_stream: rate(endpoint_stream),
+            endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
+        });
     }
+    Bounds { rounds }
 }
 
 /// One stream run of `--solo-sweep`.

@@ -144,6 +144,16 @@ pub struct PairedRatios {
     pub depth_trace: Vec<Vec<f64>>,
 }
 
+/// `median [lowest, highest]` of ratios, or "n/a" for none.
+fn ratio_cell(v: &[f64]) -> String {
+    if v.is_empty() {
+        return "n/a".into();
+    }
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    format!("{:.2}x [{lo:.2}, {hi:.2}]", median(v))
+}
+
 /// Median of `v` (NaN if empty).
 fn median(v: &[f64]) -> f64 {
     let mut v = v.to_vec();
@@ -468,21 +478,22 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
-    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`): per-ray traversal with hot caches (each ray traced twice in a row, the second trace timed) and the rays ordered by their own closest hit point:\n\n| scene | per-ray Mrays/s | per-ray, hot caches | hot / cold | streams Mrays/s | streams, hot caches | hot / cold | endpoint order, {INTERLEAVE} at once | endpoint order, streams | node fetches/ray, endpoint streams |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
+    md.push_str("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, four at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal four at once:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray 4 at once | endpoint order / clusters, streams | cluster streams / unsorted 4 at once | node fetches/ray, endpoint streams |\n|---|---|---|---|---|---|---:|\n");
     for s in &report.scenes {
-        let b = &s.layouts.bounds;
+        let r = &s.layouts.bounds.rounds;
+        let ratio = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
+            ratio_cell(&r.iter().map(f).collect::<Vec<_>>())
+        };
         md.push_str(&format!(
-            "| {} | {:.2} | {:.2} | {:.2}× | {:.2} | {:.2} | {:.2}× | {:.2} | {:.2} | {:.2} |\n",
+            "| {} | {} | {} | {} | {} | {} | {:.2} |\n",
             s.scene,
-            b.cold_per_ray_mrays_per_s,
-            b.hot_per_ray_mrays_per_s,
-            b.hot_per_ray_mrays_per_s / b.cold_per_ray_mrays_per_s.max(1e-9),
-            b.cold_stream_mrays_per_s,
-            b.hot_stream_mrays_per_s,
-            b.hot_stream_mrays_per_s / b.cold_stream_mrays_per_s.max(1e-9),
-            b.endpoint_interleaved_mrays_per_s,
-            b.endpoint_stream_mrays_per_s,
-            b.endpoint_stream_node_fetches_per_ray
+            ratio(&|b| b.hot_per_ray / b.cold_per_ray),
+            ratio(&|b| b.hot_stream / b.cold_stream),
+            ratio(&|b| b.endpoint_interleaved / b.unsorted_interleaved),
+            ratio(&|b| b.endpoint_stream / b.cold_stream),
+            ratio(&|b| b.cold_stream / b.unsorted_interleaved),
+            r.last()
+                .map_or(0.0, |b| b.endpoint_stream_node_fetches_per_ray)
         ));
     }
     if report
@@ -511,14 +522,7 @@ fn markdown(report: &BenchReport) -> String {
         return md;
     }
     md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered again in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
-    let cell = |v: Option<&Vec<f64>>| match v {
-        Some(v) if !v.is_empty() => {
-            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-            let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            format!("{:.2}x [{lo:.2}, {hi:.2}]", median(v))
-        }
-        _ => "n/a".into(),
-    };
+    let cell = |v: Option<&Vec<f64>>| v.map_or("n/a".into(), |v| ratio_cell(v));
     for s in &report.scenes {
         for m in &s.modes {
             let Some(p) = &m.paired else {
