@@ -91,6 +91,9 @@ pub struct BoundsRound {
     pub hot_per_ray: f64,
     /// Per ray, [`INTERLEAVE`] at once, unsorted.
     pub unsorted_interleaved: f64,
+    /// Per ray, [`INTERLEAVE`] at once, the rays in the Morton order of their pixels, as a
+    /// render's wavefront meets them when it follows its tiles.
+    pub pixel_interleaved: f64,
     /// Per ray, [`INTERLEAVE`] at once, the rays in endpoint order.
     pub endpoint_interleaved: f64,
     /// The clustering's streams.
@@ -107,7 +110,12 @@ pub struct BoundsRound {
 /// order and into cluster order, so that the orders' rates are those of the traversal alone:
 /// gathering rays from a large array in another order costs a cache miss per ray, which a
 /// render pays in every mode that sorts (the renders' comparisons count it).
-fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -> Bounds {
+fn bounds(
+    prepared: &Prepared,
+    rays: &[Ray],
+    pixels: &[u64],
+    clustering: &cluster::Clustering,
+) -> Bounds {
     let cluster_size = (rays.len() / clustering.clusters.len().max(1)).max(1);
     let bvh = &prepared.bvh;
     let n = rays.len();
@@ -135,6 +143,9 @@ fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -
         .collect();
     order.sort_unstable();
     let by_end: Vec<Ray> = order.iter().map(|&(_, i)| rays[i as usize]).collect();
+    let mut tiles: Vec<(u64, u32)> = pixels.iter().zip(0..).map(|(&p, i)| (p, i)).collect();
+    tiles.sort_unstable();
+    let by_pixel: Vec<Ray> = tiles.iter().map(|&(_, i)| rays[i as usize]).collect();
     let by_cluster: Vec<Ray> = clustering.order.iter().map(|&i| rays[i as usize]).collect();
     let seq: Vec<u32> = (0..n as u32).collect();
     let mut out = vec![Hit::MISS; n];
@@ -167,8 +178,11 @@ fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -
         let mut interleaved = |rays: &[Ray]| {
             time(&mut || bvh.closest_interleaved(rays, &seq, &mut out, &mut c, INTERLEAVE))
         };
-        let (unsorted_interleaved, endpoint_interleaved) =
-            (interleaved(rays), interleaved(&by_end));
+        let (unsorted_interleaved, pixel_interleaved, endpoint_interleaved) = (
+            interleaved(rays),
+            interleaved(&by_pixel),
+            interleaved(&by_end),
+        );
         let mut fetches = TraceCounters::default();
         let endpoint_stream = time(&mut || {
             for (ids, out) in seq.chunks(cluster_size).zip(out.chunks_mut(cluster_size)) {
@@ -188,6 +202,7 @@ fn bounds(prepared: &Prepared, rays: &[Ray], clustering: &cluster::Clustering) -
             cold_per_ray: rate(cold),
             hot_per_ray: rate(hot),
             unsorted_interleaved: rate(unsorted_interleaved),
+            pixel_interleaved: rate(pixel_interleaved),
             endpoint_interleaved: rate(endpoint_interleaved),
             cold_stream: rate(cold_stream),
             hot_stream: rate(hot_stream),
@@ -305,8 +320,8 @@ fn trace_streams(
 }
 
 /// Camera rays through pseudo-random pixels, then a cosine-distributed direction from each
-/// hit: the rays of depth 1.
-fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<Ray> {
+/// hit: the rays of depth 1, each with the Morton code of its pixel (its place in tile order).
+fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<(Ray, u64)> {
     let scene = &prepared.scene;
     let desc = scene
         .cameras
@@ -318,7 +333,9 @@ fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<Ray> {
     (0..count)
         .filter_map(|i| {
             let k = PathKey::new(99, i, 0);
-            let ray = camera.ray(k.uniform(0, 0) * 256.0, k.uniform(0, 1) * 256.0);
+            let (x, y) = (k.uniform(0, 0) * 256.0, k.uniform(0, 1) * 256.0);
+            let ray = camera.ray(x, y);
+            let pixel = cluster::morton3(x as u32, y as u32, 0);
             let hit = prepared.bvh.closest(&ray, &mut counters);
             hit.is_hit().then(|| {
                 let hp = scene.hit_point(hit.prim, hit.u, hit.v);
@@ -328,7 +345,7 @@ fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<Ray> {
                     hp.ng
                 };
                 let d = Frame::from_normal(n).to_world(cosine_hemisphere(k.uniform2(0, 2)));
-                spawn_ray(hp.p, n, d)
+                (spawn_ray(hp.p, n, d), pixel)
             })
         })
         .collect()
@@ -346,7 +363,8 @@ pub fn compare(
     name: &str,
     options: &Options,
 ) -> Result<LayoutResult> {
-    let rays = bounce_rays(prepared, options.rays);
+    let (rays, pixels): (Vec<Ray>, Vec<u64>) =
+        bounce_rays(prepared, options.rays).into_iter().unzip();
     let tris = &prepared.scene.positions;
     let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
         .iter()
@@ -461,7 +479,7 @@ pub fn compare(
         &options.interleave_sweep,
     );
     let n = rays.len().max(1) as f64;
-    let bounds = bounds(prepared, &rays, &clustering);
+    let bounds = bounds(prepared, &rays, &pixels, &clustering);
     Ok(LayoutResult {
         bounds,
         sorted_per_ray_mrays_per_s: sorted_per_ray,

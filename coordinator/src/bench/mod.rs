@@ -478,20 +478,21 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
-    md.push_str("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, four at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal four at once:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray 4 at once | endpoint order / clusters, streams | cluster streams / unsorted 4 at once | node fetches/ray, endpoint streams |\n|---|---|---|---|---|---|---:|\n");
+    md.push_str("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, four at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal four at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles):\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray 4 at once | endpoint order / clusters, streams | cluster streams / unsorted 4 at once | cluster streams / pixel order 4 at once | node fetches/ray, endpoint streams |\n|---|---|---|---|---|---|---|---:|\n");
     for s in &report.scenes {
         let r = &s.layouts.bounds.rounds;
         let ratio = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
             ratio_cell(&r.iter().map(f).collect::<Vec<_>>())
         };
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {:.2} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {:.2} |\n",
             s.scene,
             ratio(&|b| b.hot_per_ray / b.cold_per_ray),
             ratio(&|b| b.hot_stream / b.cold_stream),
             ratio(&|b| b.endpoint_interleaved / b.unsorted_interleaved),
             ratio(&|b| b.endpoint_stream / b.cold_stream),
             ratio(&|b| b.cold_stream / b.unsorted_interleaved),
+            ratio(&|b| b.cold_stream / b.pixel_interleaved),
             r.last()
                 .map_or(0.0, |b| b.endpoint_stream_node_fetches_per_ray)
         ));
