@@ -236,22 +236,22 @@ impl Bvh {
         }
         // Gathered first, as a stream gathers its rays (see `stream.rs`).
         let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
+        let unhit = |r: &Ray| Hit {
+            t: r.t_max,
+            ..Hit::MISS
+        };
         let begin = |k: usize, slot: &mut (usize, PreparedRay, Descent, Hit)| {
-            let r = &rays[k];
             slot.0 = k;
-            slot.1 = PreparedRay::new(r);
+            slot.1 = PreparedRay::new(&rays[k]);
             slot.2.start(0);
-            slot.3 = Hit {
-                t: r.t_max,
-                ..Hit::MISS
-            };
+            slot.3 = unhit(&rays[k]);
         };
         // Slots are refilled in place: a descent holds its whole stack.
         let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))
             .map(|k| {
-                let mut slot = (0, PreparedRay::new(&rays[k]), Descent::new(), Hit::MISS);
-                begin(k, &mut slot);
-                slot
+                let mut d = Descent::new();
+                d.start(0);
+                (k, PreparedRay::new(&rays[k]), d, unhit(&rays[k]))
             })
             .collect();
         let mut next = slots.len();
@@ -340,6 +340,7 @@ impl Bvh {
                         .push((node.child[lane], node.count[lane], nears[lane]));
                 }
                 d.current = (node.child[order[0]], node.count[order[0]]);
+                self.prefetch(d.current);
                 return true;
             }
         }
@@ -350,11 +351,38 @@ impl Bvh {
                 // ulps too far must not cull a hit at the best distance.
                 Some((next, count, near)) if near <= best.t * WIDEN => {
                     d.current = (next, count);
+                    self.prefetch(d.current);
                     return true;
                 }
                 Some(_) => {}
                 None => return false,
             }
+        }
+    }
+}
+
+impl Bvh {
+    /// Asks for the subtree `(child, leaf count)` ahead of its visit: an inner node's two
+    /// cache lines, or a leaf's triangles. Only a hint to the memory system (`prefetcht0` on
+    /// x86_64): it changes no result, but a descent advanced among others (see
+    /// [`Bvh::closest_interleaved`]) then finds its next node arrived instead of waiting
+    /// for it, and the wait does not hold back the instructions behind it as a load would.
+    #[inline(always)]
+    fn prefetch(&self, (child, count): (u32, u16)) {
+        use mem_prefetch::prefetch_read_data;
+        let first = child as usize;
+        if count > 0 {
+            // Triangles are 36 bytes apart, so each starting address, and the last one's
+            // end, touch every cache line of the leaf.
+            let leaf = &self.tris[first..first + count as usize];
+            leaf.iter().for_each(prefetch_read_data::<_, 3>);
+            if let Some(last) = leaf.last() {
+                prefetch_read_data::<_, 3>(&last[2]);
+            }
+        } else {
+            let node = &self.nodes[first];
+            prefetch_read_data::<_, 3>(&node.min);
+            prefetch_read_data::<_, 3>(&node.child);
         }
     }
 }
@@ -454,7 +482,7 @@ mod tests {
         }
         assert!(counters.node_tests > 0 && counters.tri_tests > 0);
         let ids: Vec<u32> = (0..rays.len() as u32).collect();
-        for at_once in [1, 3, 4] {
+        for at_once in [1, 3, 4, INTERLEAVE] {
             let mut hits = vec![Hit::MISS; rays.len()];
             bvh.closest_interleaved(&rays, &ids, &mut hits, &mut counters, at_once);
             assert!(hits == expects, "{at_once} at once");

@@ -25,7 +25,9 @@
 //! Per-ray descents wait on memory at every node, one miss after another. So the stream keeps
 //! [`StreamScratch::interleave`] handed-over rays descending at once and advances them in
 //! turn, one node each, which lets their misses overlap; a new hand-off waits for a free
-//! slot, and the stream goes on meanwhile.
+//! slot, and the stream goes on meanwhile. Each descent prefetches the node it will visit
+//! next, and the stream each child it pushes, so the fetches run while other work goes on.
+//! Prefetches are hints: they change no result.
 
 use glam::Vec3;
 
@@ -64,11 +66,15 @@ pub struct StreamScratch {
 /// (BENCHMARKS.md, `bench --solo-sweep`).
 pub const SOLO_BELOW: usize = 8;
 
-/// The default [`StreamScratch::interleave`]: on 1 M depth-1 rays of the 5 M-triangle
-/// benchmark scene, streams handing over 4 rays at once traced 1.16-1.27 times as fast as
-/// streams handing them over one by one, in each of three rounds (2 at once: 1.13-1.26, 8:
-/// 1.07-1.22; `bench --interleave-sweep`, BENCHMARKS.md), with 1-3 % more node tests.
-pub const INTERLEAVE: usize = 4;
+/// The default [`StreamScratch::interleave`], and the number of rays per-ray traversal
+/// advances at once (`trace.rs`). Descents advanced in turn overlap their cache misses, and
+/// since each descent prefetches its next node (`Bvh::prefetch`) more of them pay: on 1 M
+/// depth-1 rays of the 5 M-triangle benchmark scene, one thread, per-ray traversal 8 at once
+/// traced 1.16-1.24 M rays/s in four runs where 4 at once traced 0.76-1.10 (12 at once was
+/// within noise of 8), and streams 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4
+/// (`bench --rays-only`, `--interleave-sweep`; BENCHMARKS.md). Before the prefetch, 4 was
+/// best: 1.16-1.27 times one by one.
+pub const INTERLEAVE: usize = 8;
 
 /// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
 /// since entry distances are never negative.
@@ -257,6 +263,7 @@ impl Bvh {
                     lists[pos] = (ray, near[lane]);
                     pos += usize::from(mask >> lane & 1);
                 }
+                self.prefetch((node.child[lane], node.count[lane]));
                 s.stack.push((
                     node.child[lane],
                     node.count[lane],
@@ -348,7 +355,7 @@ mod tests {
     }
 
     /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
-    /// thresholds and one to four descents at once: closest hits and occlusion of the stream equal the per-ray ones.
+    /// thresholds and one to eight descents at once: closest hits and occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
