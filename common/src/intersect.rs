@@ -50,7 +50,7 @@ impl ShearedRay {
 
     /// The hit distance and the barycentrics `(t, b1, b2)` of the triangle `(p0, p1, p2)`, if
     /// the ray hits it at `0 < t <= t_max`. Degenerate (zero-area) triangles are never hit.
-    #[inline]
+    #[inline(always)]
     pub fn intersect(&self, p0: Vec3, p1: Vec3, p2: Vec3, t_max: f32) -> Option<(f32, f32, f32)> {
         let (kx, ky, kz) = (self.kx, self.ky, self.kz);
         let a = p0 - self.origin;
