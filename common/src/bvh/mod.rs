@@ -53,10 +53,16 @@ const GAMMA3: f32 = 3.0 * f32::EPSILON * 0.5 / (1.0 - 3.0 * f32::EPSILON * 0.5);
 /// A four-wide BVH over the scene's triangles, with the triangles stored in leaf order.
 pub struct Bvh {
     nodes: Vec<Node4>,
-    /// Triangle vertices in leaf order.
-    tris: Vec<[Vec3; 3]>,
-    /// For each triangle in leaf order, its index in the scene.
-    prim_ids: Vec<u32>,
+    /// The triangles in leaf order.
+    tris: Vec<LeafTri>,
+}
+
+/// A triangle of a leaf: its vertices and its index in the scene side by side, so that a hit
+/// needs no second fetch (a separate array of indices cost a cache miss per hit found).
+#[derive(Clone, Copy, Debug)]
+struct LeafTri {
+    v: [Vec3; 3],
+    prim: u32,
 }
 
 /// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
@@ -122,7 +128,6 @@ impl Bvh {
             return Bvh {
                 nodes: Vec::new(),
                 tris: Vec::new(),
-                prim_ids: Vec::new(),
             };
         }
         let obvhs_tris: Vec<Triangle> = tris
@@ -141,12 +146,14 @@ impl Bvh {
         let leaf_tris = bvh2
             .primitive_indices
             .iter()
-            .map(|&i| tris[i as usize])
+            .map(|&prim| LeafTri {
+                v: tris[prim as usize],
+                prim,
+            })
             .collect();
         Bvh {
             nodes: wide::collapse(&bvh2.nodes),
             tris: leaf_tris,
-            prim_ids: bvh2.primitive_indices,
         }
     }
 
@@ -157,9 +164,7 @@ impl Bvh {
 
     /// Bytes held by the nodes and the leaf-ordered triangles.
     pub fn memory_bytes(&self) -> usize {
-        self.nodes.len() * size_of::<Node4>()
-            + self.tris.len() * size_of::<[Vec3; 3]>()
-            + self.prim_ids.len() * size_of::<u32>()
+        self.nodes.len() * size_of::<Node4>() + self.tris.len() * size_of::<LeafTri>()
     }
 
     /// The closest hit of `ray` in `(0, ray.t_max]`, ties going to the smallest primitive id.
@@ -316,9 +321,11 @@ impl Bvh {
             let first = child as usize;
             for i in first..first + count as usize {
                 counters.tri_tests += 1;
-                let [p0, p1, p2] = self.tris[i];
+                let LeafTri {
+                    v: [p0, p1, p2],
+                    prim,
+                } = self.tris[i];
                 if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
-                    let prim = self.prim_ids[i];
                     if t < best.t || prim < best.prim {
                         *best = Hit { t, prim, u, v };
                         if stop(best, prim) {
@@ -372,12 +379,12 @@ impl Bvh {
         use mem_prefetch::prefetch_read_data;
         let first = child as usize;
         if count > 0 {
-            // Triangles are 36 bytes apart, so each starting address, and the last one's
+            // Triangles are 40 bytes apart, so each starting address, and the last one's
             // end, touch every cache line of the leaf.
             let leaf = &self.tris[first..first + count as usize];
             leaf.iter().for_each(prefetch_read_data::<_, 3>);
             if let Some(last) = leaf.last() {
-                prefetch_read_data::<_, 3>(&last[2]);
+                prefetch_read_data::<_, 3>(&last.prim);
             }
         } else {
             let node = &self.nodes[first];

@@ -31,7 +31,7 @@
 
 use glam::Vec3;
 
-use super::{Bvh, Descent, PreparedRay, TraceCounters, WIDEN, wide};
+use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, wide};
 use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -194,10 +194,12 @@ impl Bvh {
                     let best = &mut s.best[i];
                     for j in first..first + count as usize {
                         counters.tri_tests += 1;
-                        let [p0, p1, p2] = self.tris[j];
+                        let LeafTri {
+                            v: [p0, p1, p2],
+                            prim,
+                        } = self.tris[j];
                         if let Some((t, u, v)) = s.prepared[i].sheared.intersect(p0, p1, p2, best.t)
                         {
-                            let prim = self.prim_ids[j];
                             if t < best.t || prim < best.prim {
                                 *best = Hit { t, prim, u, v };
                                 if any_hit {
