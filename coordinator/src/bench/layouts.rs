@@ -75,7 +75,7 @@ pub struct LayoutResult {
 /// - Endpoint order: the rays sorted by the Morton code of their own closest hit point
 ///   (misses last, by direction), which a key computed before tracing can only approximate:
 ///   rays that end in the same leaf are traced one after another, so the bottom levels a ray
-///   needs are most likely in cache; for per-ray traversal four at once and for streams of
+///   needs are most likely in cache; for per-ray traversal [`INTERLEAVE`] at once and for streams of
 ///   the clustering's mean cluster size.
 #[derive(Debug, Default, Serialize)]
 pub struct Bounds {
