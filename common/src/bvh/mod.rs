@@ -14,12 +14,14 @@ use std::time::Duration;
 use glam::{Vec3, Vec3A};
 use obvhs::{BvhBuildParams, triangle::Triangle};
 
+mod huge;
 mod stream;
 mod wide;
 
 pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch};
 
 use crate::ray::{Hit, NO_HIT, Ray};
+use huge::HugeSlice;
 use wide::{Node4, PreparedRay, WIDEN};
 
 /// Traversal work done, added up over any number of rays.
@@ -52,14 +54,15 @@ const GAMMA3: f32 = 3.0 * f32::EPSILON * 0.5 / (1.0 - 3.0 * f32::EPSILON * 0.5);
 
 /// A four-wide BVH over the scene's triangles, with the triangles stored in leaf order.
 pub struct Bvh {
-    nodes: Vec<Node4>,
+    nodes: HugeSlice<Node4>,
     /// The triangles in leaf order.
-    tris: Vec<LeafTri>,
+    tris: HugeSlice<LeafTri>,
 }
 
 /// A triangle of a leaf: its vertices and its index in the scene side by side, so that a hit
 /// needs no second fetch (a separate array of indices cost a cache miss per hit found).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
 struct LeafTri {
     v: [Vec3; 3],
     prim: u32,
@@ -126,8 +129,8 @@ impl Bvh {
     pub fn build(tris: &[[Vec3; 3]]) -> Bvh {
         if tris.is_empty() {
             return Bvh {
-                nodes: Vec::new(),
-                tris: Vec::new(),
+                nodes: HugeSlice::new(Vec::new()),
+                tris: HugeSlice::new(Vec::new()),
             };
         }
         let obvhs_tris: Vec<Triangle> = tris
@@ -152,8 +155,8 @@ impl Bvh {
             })
             .collect();
         Bvh {
-            nodes: wide::collapse(&bvh2.nodes),
-            tris: leaf_tris,
+            nodes: HugeSlice::new(wide::collapse(&bvh2.nodes)),
+            tris: HugeSlice::new(leaf_tris),
         }
     }
 

@@ -17,7 +17,7 @@ use crate::ray::Ray;
 pub(super) const WIDEN: f32 = 1.0 + 2.0 * GAMMA3;
 
 /// A node with up to four children, their boxes stored lane by lane (structure of arrays).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C, align(64))]
 pub(super) struct Node4 {
     /// Per axis, the four children's box minima.
@@ -30,6 +30,9 @@ pub(super) struct Node4 {
     pub count: [u16; 4],
     /// Bit `i` is set when lane `i` holds a child.
     pub valid: u32,
+    /// Fills the node to its 128 bytes, so that it has no padding and can live in any
+    /// plain memory (`huge.rs`).
+    pad: u32,
 }
 
 impl Node4 {
@@ -39,6 +42,7 @@ impl Node4 {
         child: [0; 4],
         count: [0; 4],
         valid: 0,
+        pad: 0,
     };
 
     fn set_lane(&mut self, lane: usize, node: &Bvh2Node, child: u32, count: u16) {
