@@ -106,13 +106,22 @@ pub struct BoundsRound {
     pub endpoint_stream_node_fetches_per_ray: f64,
 }
 
-/// Measures three rounds of [`Bounds`] on `rays`. The rays are first copied into endpoint
-/// order and into cluster order, so that the orders' rates are those of the traversal alone:
-/// gathering rays from a large array in another order costs a cache miss per ray, which a
-/// render pays in every mode that sorts (the renders' comparisons count it).
+/// The rays in ascending order of `keys` (one per ray).
+fn in_key_order(rays: &[Ray], keys: impl Iterator<Item = u64>) -> Vec<Ray> {
+    let mut order: Vec<(u64, u32)> = keys.zip(0..).collect();
+    order.sort_unstable();
+    order.iter().map(|&(_, i)| rays[i as usize]).collect()
+}
+
+/// Measures three rounds of [`Bounds`] on `rays`, whose closest hits are `hits`. The rays are
+/// first copied into endpoint, pixel and cluster order, so that the orders' rates are those
+/// of the traversal alone: gathering rays from a large array in another order costs a cache
+/// miss per ray, which a render pays in every mode that sorts (the renders' comparisons count
+/// it).
 fn bounds(
     prepared: &Prepared,
     rays: &[Ray],
+    hits: &[Hit],
     pixels: &[u64],
     clustering: &cluster::Clustering,
 ) -> Bounds {
@@ -121,31 +130,23 @@ fn bounds(
     let n = rays.len();
     let rate = |seconds: f64| n as f64 / seconds.max(1e-9) / 1e6;
     let mut c = TraceCounters::default();
-    let hits: Vec<Hit> = rays.iter().map(|r| bvh.closest(r, &mut c)).collect();
     let (lo, hi) = prepared.bounds;
     let scale = Vec3::splat((1u32 << 21) as f32 - 1.0) / (hi - lo).max(Vec3::splat(1e-30));
     let cell = |p: Vec3| {
         let q = ((p - lo) * scale).clamp(Vec3::ZERO, Vec3::splat((1u32 << 21) as f32 - 1.0));
         cluster::morton3(q.x as u32, q.y as u32, q.z as u32)
     };
-    let mut order: Vec<(u64, u32)> = rays
-        .iter()
-        .zip(&hits)
-        .enumerate()
-        .map(|(i, (r, h))| {
-            let key = if h.is_hit() {
+    let by_end = in_key_order(
+        rays,
+        rays.iter().zip(hits).map(|(r, h)| {
+            if h.is_hit() {
                 cell(r.origin + r.dir * h.t)
             } else {
                 1 << 63 | cell(lo + (r.dir * 0.5 + 0.5) * (hi - lo))
-            };
-            (key, i as u32)
-        })
-        .collect();
-    order.sort_unstable();
-    let by_end: Vec<Ray> = order.iter().map(|&(_, i)| rays[i as usize]).collect();
-    let mut tiles: Vec<(u64, u32)> = pixels.iter().zip(0..).map(|(&p, i)| (p, i)).collect();
-    tiles.sort_unstable();
-    let by_pixel: Vec<Ray> = tiles.iter().map(|&(_, i)| rays[i as usize]).collect();
+            }
+        }),
+    );
+    let by_pixel = in_key_order(rays, pixels.iter().copied());
     let by_cluster: Vec<Ray> = clustering.order.iter().map(|&i| rays[i as usize]).collect();
     let seq: Vec<u32> = (0..n as u32).collect();
     let mut out = vec![Hit::MISS; n];
@@ -460,12 +461,14 @@ pub fn compare(
     let sorted_per_ray = mrays_per_s(rays.len(), start);
     let mut stream_counters = TraceCounters::default();
     let mut scratch = StreamScratch::default();
+    // In cluster order: `hits` keeps the per-ray hits, in ray order, for the bounds.
+    let mut stream_hits = vec![Hit::MISS; rays.len()];
     let start = Instant::now();
     trace_streams(
         prepared,
         &rays,
         &clustering,
-        &mut hits,
+        &mut stream_hits,
         &mut stream_counters,
         &mut scratch,
     );
@@ -474,12 +477,12 @@ pub fn compare(
         prepared,
         &rays,
         &clustering,
-        &mut hits,
+        &mut stream_hits,
         &options.solo_sweep,
         &options.interleave_sweep,
     );
     let n = rays.len().max(1) as f64;
-    let bounds = bounds(prepared, &rays, &pixels, &clustering);
+    let bounds = bounds(prepared, &rays, &hits, &pixels, &clustering);
     Ok(LayoutResult {
         bounds,
         sorted_per_ray_mrays_per_s: sorted_per_ray,
