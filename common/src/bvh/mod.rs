@@ -18,7 +18,7 @@ mod huge;
 mod stream;
 mod wide;
 
-pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch};
+pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
 
 use crate::ray::{Hit, NO_HIT, Ray};
 use huge::HugeSlice;

@@ -57,6 +57,22 @@ pub struct StreamScratch {
     /// How many handed-over rays descend at once, one node each in turn, so that their
     /// cache misses overlap; 1 traces each to its end before the stream goes on.
     pub interleave: usize,
+    /// Where the node tests go, added up over every stream this scratch traces (the
+    /// benchmark reads and resets them).
+    pub tally: StreamTally,
+}
+
+/// Node tests of stream traversal by where they are made. The rest of a stream's node tests
+/// (`TraceCounters::node_tests`) are made by the per-ray descents of handed-over rays.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct StreamTally {
+    /// Made while filtering a list of rays at a node fetched once for all of them.
+    pub filter_node_tests: u64,
+    /// Of those, made at nodes where the list's rays entered at most one child between
+    /// them. Only these could a test of the whole cluster's bounding volume (box of origins,
+    /// cone of directions) have replaced, as an entry-point search does: where rays part
+    /// ways, each must still be tested to know which way it goes.
+    pub unsplit_node_tests: u64,
 }
 
 /// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
@@ -106,6 +122,7 @@ impl Default for StreamScratch {
             slot_rays: Vec::new(),
             solo_below: SOLO_BELOW,
             interleave: INTERLEAVE,
+            tally: StreamTally::default(),
         }
     }
 }
@@ -234,6 +251,7 @@ impl Bvh {
             // Filter the list's rays through the four child boxes at once.
             s.masks.clear();
             s.nears.clear();
+            let tests_before = counters.node_tests;
             let mut entered = 0u32;
             for k in start..start + len {
                 let (mask, near) = match s.live(k) {
@@ -247,6 +265,11 @@ impl Bvh {
                 entered |= mask;
                 s.masks.push(mask as u8);
                 s.nears.push(near);
+            }
+            let tests = counters.node_tests - tests_before;
+            s.tally.filter_node_tests += tests;
+            if entered.count_ones() <= 1 {
+                s.tally.unsplit_node_tests += tests;
             }
             // Children's lists are appended farthest first along the cluster's mean
             // direction, so the nearest is on top of the stack and at the arena's end.
@@ -394,6 +417,44 @@ mod tests {
         assert!(
             streamed.node_fetches < streamed.node_tests,
             "streams share node fetches"
+        );
+    }
+
+    /// A stream that never hands over makes all its node tests filtering; one that hands
+    /// over at the root makes none; in between the filter's share lies strictly between, and
+    /// its unsplit tests are a part of it.
+    #[test]
+    fn the_tally_splits_node_tests_by_where_they_are_made() {
+        let scene = cornell_spheres(2000).to_scene();
+        let bvh = Bvh::build(&scene.positions);
+        let rays = hard_rays(&scene, 4096, 7);
+        let ids: Vec<u32> = (0..rays.len() as u32).collect();
+        let mut hits = vec![Hit::MISS; ids.len()];
+        let mut trace = |solo_below: usize| {
+            let mut scratch = StreamScratch {
+                solo_below,
+                ..StreamScratch::default()
+            };
+            let mut counters = TraceCounters::default();
+            for chunk in ids.chunks(256) {
+                bvh.closest_stream(
+                    &rays,
+                    chunk,
+                    &mut hits[..chunk.len()],
+                    &mut counters,
+                    &mut scratch,
+                );
+            }
+            (scratch.tally, counters.node_tests)
+        };
+        let (pure, tests) = trace(0);
+        assert_eq!(pure.filter_node_tests, tests);
+        let (per_ray, _) = trace(usize::MAX);
+        assert_eq!(per_ray, StreamTally::default());
+        let (handed, tests) = trace(SOLO_BELOW);
+        assert!(0 < handed.filter_node_tests && handed.filter_node_tests < tests);
+        assert!(
+            0 < handed.unsplit_node_tests && handed.unsplit_node_tests < handed.filter_node_tests
         );
     }
 }

@@ -53,6 +53,13 @@ pub struct LayoutResult {
     pub stream_node_fetches_per_ray: f64,
     /// Node tests per ray of the stream traversal.
     pub stream_node_tests_per_ray: f64,
+    /// Of the stream's node tests per ray, those made filtering lists at shared nodes (the
+    /// rest are made by the descents of handed-over rays).
+    pub stream_filter_node_tests_per_ray: f64,
+    /// Of those, the ones at nodes where the list's rays entered at most one child: the most
+    /// an entry-point search by the cluster's bounding volume could save
+    /// ([`clustrace_common::bvh::StreamTally`]).
+    pub stream_unsplit_node_tests_per_ray: f64,
     /// Node tests per ray of per-ray traversal.
     pub per_ray_node_tests_per_ray: f64,
     /// Seconds to cluster the rays (keys, radix sort, cut).
@@ -473,6 +480,7 @@ pub fn compare(
         &mut scratch,
     );
     let sorted_stream = mrays_per_s(rays.len(), start);
+    let tally = scratch.tally;
     let solo_sweep = sweep_solo(
         prepared,
         &rays,
@@ -490,6 +498,8 @@ pub fn compare(
         clusters: clustering.clusters.len(),
         stream_node_fetches_per_ray: stream_counters.node_fetches as f64 / n,
         stream_node_tests_per_ray: stream_counters.node_tests as f64 / n,
+        stream_filter_node_tests_per_ray: tally.filter_node_tests as f64 / n,
+        stream_unsplit_node_tests_per_ray: tally.unsplit_node_tests as f64 / n,
         per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
         cluster_s,
         solo_sweep,

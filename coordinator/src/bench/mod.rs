@@ -460,11 +460,11 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
-    md.push_str(&format!("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | unsorted per-ray, {INTERLEAVE} at once, Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
+    md.push_str(&format!("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | unsorted per-ray, {INTERLEAVE} at once, Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | of which filtering shared nodes | of which where no rays part | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
     for s in &report.scenes {
         let l = &s.layouts;
         md.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.2} |\n",
+            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
             s.scene,
             l.rays,
             l.clusters,
@@ -475,6 +475,8 @@ fn markdown(report: &BenchReport) -> String {
             l.sorted_stream_mrays_per_s,
             l.per_ray_node_tests_per_ray,
             l.stream_node_tests_per_ray,
+            l.stream_filter_node_tests_per_ray,
+            l.stream_unsplit_node_tests_per_ray,
             l.stream_node_fetches_per_ray
         ));
     }
