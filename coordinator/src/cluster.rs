@@ -4,10 +4,11 @@
 //! with the octahedral map and binned on an N×N grid, so each bin covers a solid angle of
 //! about 4π/N² (the paper's ε; `dir_bins` = N). The origin is quantized inside the scene
 //! bounds to a 2^level grid per axis and its Morton code taken (the ray's "place of birth").
-//! Keys are radix-sorted (LSD, 8-bit digits, only over the bits in use) together with the ray
-//! ids, and the sorted runs of equal keys are cut into clusters: a run longer than
-//! `max_size` is split, and runs shorter than `min_size` are merged with their sorted
-//! neighbours until the cluster reaches `min_size`.
+//! Keys of up to [`COUNTING_SORT_MAX_BITS`] bits (those the automatic sizing makes) are
+//! sorted with the ray ids by one counting pass, longer ones by an LSD radix sort (8-bit
+//! digits, only over the bits in use), and the sorted runs of equal keys are cut into
+//! clusters: a run longer than `max_size` is split, and runs shorter than `min_size` are
+//! merged with their sorted neighbours until the cluster reaches `min_size`.
 //!
 //! Clustering only reorders: every input id appears exactly once in the output order.
 
@@ -352,6 +353,11 @@ pub fn radix_sort_by<T: Copy + Default>(v: &mut Vec<T>, bits: u32, key: impl Fn(
     }
 }
 
+/// Keys of at most this many bits are sorted by one counting pass, whose count per key
+/// (256 KiB at most) stays in the caches: the automatic sizing gives keys of 10 bits to 1 M
+/// rays and 13 to 4 M. Longer keys go through the radix sort, two or more passes.
+pub const COUNTING_SORT_MAX_BITS: u32 = 16;
+
 /// Clusters the rays `ids` (indices into `rays`) for scene bounds `(lo, hi)`.
 pub fn cluster(
     rays: &[Ray],
@@ -366,6 +372,9 @@ pub fn cluster(
     // A key of at most 32 bits travels with its ray id in one word, `key << 32 | id`: half
     // the bytes of a (key, id) pair for the sort to move.
     let key = |id: u32| space.key(&rays[id as usize]);
+    if bits <= COUNTING_SORT_MAX_BITS {
+        return count_and_cut(ids, bits, (min, max), key);
+    }
     if bits <= 32 {
         sort_and_cut(
             ids,
@@ -397,24 +406,67 @@ fn sort_and_cut<T: Copy + Default + Send>(
         .map(|&i| make(i))
         .collect();
     radix_sort_by(&mut items, bits, &key);
+    let mut runs = Vec::new();
+    let mut start = 0;
+    while start < items.len() {
+        let k = key(&items[start]);
+        let end = start + items[start..].partition_point(|x| key(x) == k);
+        runs.push(end - start);
+        start = end;
+    }
     Clustering {
         order: items.iter().map(id).collect(),
-        clusters: cut(items.len(), |i| key(&items[i]), min, max),
+        clusters: cut(runs, min, max),
     }
 }
 
-/// Cuts `n` sorted keys (`key(i)` the i-th) into clusters: equal-key runs, split above
-/// `max`, merged below `min`.
-fn cut(n: usize, key: impl Fn(usize) -> u64, min: u32, max: u32) -> Vec<Cluster> {
+/// The counting sort of short keys: each id's key (computed in parallel), a count per key,
+/// and each id written at its key's next place. Stable, so the order is the radix sort's;
+/// the runs of equal keys are the non-zero counts, so the sorted keys are never stored.
+fn count_and_cut(
+    ids: &[u32],
+    bits: u32,
+    (min, max): (u32, u32),
+    key: impl Fn(u32) -> u64 + Sync + Send,
+) -> Clustering {
+    let keys: Vec<u32> = ids
+        .par_iter()
+        .with_min_len(4096)
+        .map(|&i| key(i) as u32)
+        .collect();
+    let mut next = vec![0u32; 1 << bits];
+    for &k in &keys {
+        next[k as usize] += 1;
+    }
+    let runs: Vec<usize> = next
+        .iter()
+        .filter(|&&c| c > 0)
+        .map(|&c| c as usize)
+        .collect();
+    let mut at = 0;
+    for slot in next.iter_mut() {
+        (*slot, at) = (at, at + *slot);
+    }
+    let mut order = vec![0u32; ids.len()];
+    for (&k, &id) in keys.iter().zip(ids) {
+        let place = &mut next[k as usize];
+        order[*place as usize] = id;
+        *place += 1;
+    }
+    Clustering {
+        order,
+        clusters: cut(runs, min, max),
+    }
+}
+
+/// Cuts sorted rays, given as the lengths of their runs of equal keys in order, into
+/// clusters: each run split above `max`, short pieces merged below `min`.
+fn cut(runs: Vec<usize>, min: u32, max: u32) -> Vec<Cluster> {
     let mut clusters = Vec::new();
     let mut start = 0usize;
     let mut open: Option<Cluster> = None;
-    while start < n {
-        let k = key(start);
-        let mut end = start + 1;
-        while end < n && key(end) == k {
-            end += 1;
-        }
+    for run in runs {
+        let end = start + run;
         // A run becomes one or more pieces of at most `max`.
         let mut s = start;
         while s < end {
@@ -475,8 +527,9 @@ mod tests {
     fn clustering_is_a_permutation_with_sorted_keys_and_sizes_in_bounds() {
         let rays = pseudo_rays(20_000);
         let ids: Vec<u32> = (0..rays.len() as u32).rev().collect();
-        // Keys of 12 bits (packed with their ids in one word) and of 36 (in pairs).
-        for (dir_bins, origin_level) in [(8, 2), (4096, 4)] {
+        // Keys of 12 bits (counted), 22 (radix-sorted packed with their ids in one word) and
+        // 36 (radix-sorted in pairs).
+        for (dir_bins, origin_level) in [(8, 2), (256, 2), (4096, 4)] {
             let params = ClusterParams {
                 dir_bins,
                 origin_level,
@@ -486,7 +539,35 @@ mod tests {
                 order: KeyOrder::Direction,
             };
             assert_eq!(key_bits(&params) > 32, dir_bins == 4096);
+            assert_eq!(key_bits(&params) <= COUNTING_SORT_MAX_BITS, dir_bins == 8);
             check_clustering(&rays, &ids, &params);
+        }
+    }
+
+    /// The counting pass gives exactly the radix sort's clustering (the same stable order and
+    /// the same clusters), for keys up to the longest it takes.
+    #[test]
+    fn counting_sort_gives_the_radix_sorts_clustering() {
+        let rays = pseudo_rays(30_000);
+        let ids: Vec<u32> = (0..rays.len() as u32).map(|i| i * 7919 % 30_000).collect();
+        for (dir_bins, origin_level) in [(1, 0), (3, 1), (16, 2), (64, 1), (4, 4)] {
+            let params = ClusterParams {
+                dir_bins,
+                origin_level,
+                min_size: 8,
+                max_size: 100,
+                auto_size: false,
+                order: KeyOrder::Origin,
+            };
+            let bits = key_bits(&params);
+            assert!(bits <= COUNTING_SORT_MAX_BITS);
+            let (lo, hi) = (Vec3::splat(-1.0), Vec3::ONE);
+            let space = KeySpace::new(lo, hi, &params);
+            let key = |id: u32| space.key(&rays[id as usize]);
+            let counted = cluster(&rays, &ids, lo, hi, &params);
+            let radix = sort_and_cut(&ids, bits, (8, 100), |id| (key(id), id), |p| p.0, |p| p.1);
+            assert_eq!(counted, radix, "{dir_bins} bins, level {origin_level}");
+            assert!(counted.clusters.len() > 1);
         }
     }
 
