@@ -5,10 +5,10 @@
 //! about 4π/N² (the paper's ε; `dir_bins` = N). The origin is quantized inside the scene
 //! bounds to a 2^level grid per axis and its Morton code taken (the ray's "place of birth").
 //! Keys of up to [`COUNTING_SORT_MAX_BITS`] bits (those the automatic sizing makes) are
-//! sorted with the ray ids by one counting pass, longer ones by an LSD radix sort (8-bit
-//! digits, only over the bits in use), and the sorted runs of equal keys are cut into
-//! clusters: a run longer than `max_size` is split, and runs shorter than `min_size` are
-//! merged with their sorted neighbours until the cluster reaches `min_size`.
+//! sorted with the ray ids by one counting pass (a radix sort of a single digit), longer ones
+//! by an LSD radix sort of 8-bit digits over the bits in use. The sorted runs of equal keys
+//! are cut into clusters: a run longer than `max_size` is split, and runs shorter than
+//! `min_size` are merged with their sorted neighbours until the cluster reaches `min_size`.
 //!
 //! Clustering only reorders: every input id appears exactly once in the output order.
 
@@ -168,8 +168,11 @@ pub struct Decision {
 /// policy: generated in tile order they are coherent already, and sorting them lost (0.89×
 /// on the largest real model ray by ray; as streams against the wavefront's four descents at
 /// once, the real model went from 0.94× to 0.99× end to end when its camera rays were left
-/// unsorted, BENCHMARKS.md). With streams the policy falls back to per-ray traversal
-/// wherever it does not sort, except over a tree small enough for the first-level cache.
+/// unsorted, BENCHMARKS.md). With streams they are traced as unsorted streams of consecutive
+/// rays, a block of neighbouring pixels each: depth 0 then traced 1.12× (the real model) to
+/// 1.50× (5 M triangles) as fast as the wavefront's per-ray descents, median of five paired
+/// rounds (BENCHMARKS.md, fifth session). Other rays fall back to per-ray traversal wherever
+/// the policy does not sort them, except over a tree small enough for the first-level cache.
 pub fn decide(
     policy: ClusterPolicy,
     camera_rays: bool,
@@ -195,8 +198,8 @@ pub fn decide(
         }
         (ClusterPolicy::Auto, Traversal::Stream) if camera_rays => (
             false,
-            Traversal::PerRay,
-            "camera rays are coherent in tile order: per-ray descents",
+            Traversal::Stream,
+            "camera rays are coherent in tile order: unsorted streams",
         ),
         (ClusterPolicy::Auto, Traversal::Stream) if rays < AUTO_MIN_STREAM_RAYS => (
             false,
@@ -641,16 +644,16 @@ mod tests {
             assert_eq!(traversal(false, 1000, bvh, PerRay), PerRay);
         }
         // As streams: depths down to 32 Ki rays over any BVH larger than the first-level
-        // cache; camera rays or fewer rays fall back to per-ray traversal; a tree small
-        // enough for the first-level cache is traced as unsorted streams.
+        // cache; camera rays as unsorted streams; fewer rays fall back to per-ray traversal;
+        // a tree small enough for the first-level cache is traced as unsorted streams.
         assert!(!sort(true, 1 << 20, big, Stream));
-        assert_eq!(traversal(true, 1 << 20, big, Stream), PerRay);
+        assert_eq!(traversal(true, 1 << 20, big, Stream), Stream);
         assert!(sort(false, 80_000, big, Stream));
         assert!(!sort(false, 20_000, big, Stream));
         assert_eq!(traversal(false, 20_000, big, Stream), PerRay);
         assert!(sort(false, 1 << 20, mid, Stream));
         assert_eq!(traversal(false, 1 << 20, mid, Stream), Stream);
-        assert_eq!(traversal(true, 1 << 20, mid, Stream), PerRay);
+        assert_eq!(traversal(true, 1 << 20, mid, Stream), Stream);
         assert_eq!(traversal(false, 1 << 20, tiny, Stream), Stream);
     }
 

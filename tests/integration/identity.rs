@@ -173,8 +173,8 @@ fn passes_bound_the_paths_in_flight() {
 }
 
 /// The automatic policy over a BVH larger than the caches mixes traversals within one
-/// render: camera rays and small depths unsorted ray by ray, large depths sorted into
-/// streams. The image is still the classic one, bit for bit.
+/// render: camera rays as unsorted streams, small depths unsorted ray by ray, large depths
+/// sorted into streams. The image is still the classic one, bit for bit.
 #[test]
 fn automatic_policy_mixing_per_ray_and_streams_is_bit_identical() {
     let prepared = Prepared::new(procedural::cornell_spheres(150_000).to_scene());
@@ -222,5 +222,10 @@ fn automatic_policy_mixing_per_ray_and_streams_is_bit_identical() {
     assert!(
         choices.contains(&(true, Traversal::Stream)),
         "no depth was sorted into streams: {choices:?}"
+    );
+    assert_eq!(
+        stats.depths[0].closest.sorted.first().map(|c| (c.0, c.1)),
+        Some((false, Traversal::Stream)),
+        "camera rays are traced as unsorted streams"
     );
 }
