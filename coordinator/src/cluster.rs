@@ -170,9 +170,10 @@ pub struct Decision {
 /// once, the real model went from 0.94× to 0.99× end to end when its camera rays were left
 /// unsorted, BENCHMARKS.md). With streams they are traced as unsorted streams of consecutive
 /// rays, a block of neighbouring pixels each: depth 0 then traced 1.12× (the real model) to
-/// 1.50× (5 M triangles) as fast as the wavefront's per-ray descents, median of five paired
-/// rounds (BENCHMARKS.md, fifth session). Other rays fall back to per-ray traversal wherever
-/// the policy does not sort them, except over a tree small enough for the first-level cache.
+/// 1.50× (5 M triangles) as fast as the wavefront's per-ray descents, medians of five paired
+/// rounds whose A/A was 1.00× and 1.12× (BENCHMARKS.md, fifth session). Other rays fall back
+/// to per-ray traversal wherever the policy does not sort them, except over a tree small
+/// enough for the first-level cache.
 pub fn decide(
     policy: ClusterPolicy,
     camera_rays: bool,

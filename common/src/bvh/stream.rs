@@ -58,7 +58,7 @@ pub struct StreamScratch {
     /// cache misses overlap; 1 traces each to its end before the stream goes on.
     pub interleave: usize,
     /// Where the node tests go, added up over every stream this scratch traces (the
-    /// benchmark reads and resets them).
+    /// benchmark reads them from a fresh scratch).
     pub tally: StreamTally,
 }
 
