@@ -244,22 +244,22 @@ impl Bvh {
         }
         // Gathered first, as a stream gathers its rays (see `stream.rs`).
         let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
-        let unhit = |r: &Ray| Hit {
-            t: r.t_max,
-            ..Hit::MISS
+        // Ray k begins in a slot: its descent restarts at the root, and it gets its prepared
+        // ray and its best hit so far. Slots are refilled in place, since a descent holds its
+        // whole stack.
+        let begin = |k: usize, d: &mut Descent| {
+            d.start(0);
+            let best = Hit {
+                t: rays[k].t_max,
+                ..Hit::MISS
+            };
+            (PreparedRay::new(&rays[k]), best)
         };
-        let begin = |k: usize, slot: &mut (usize, PreparedRay, Descent, Hit)| {
-            slot.0 = k;
-            slot.1 = PreparedRay::new(&rays[k]);
-            slot.2.start(0);
-            slot.3 = unhit(&rays[k]);
-        };
-        // Slots are refilled in place: a descent holds its whole stack.
         let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))
             .map(|k| {
                 let mut d = Descent::new();
-                d.start(0);
-                (k, PreparedRay::new(&rays[k]), d, unhit(&rays[k]))
+                let (pr, best) = begin(k, &mut d);
+                (k, pr, d, best)
             })
             .collect();
         let mut next = slots.len();
@@ -276,7 +276,8 @@ impl Bvh {
                 }
                 done(*k, best);
                 if next < ids.len() {
-                    begin(next, slot);
+                    (*pr, *best) = begin(next, d);
+                    *k = next;
                     next += 1;
                 } else {
                     *on = false;
