@@ -373,12 +373,12 @@ pub fn cluster(
     let bits = key_bits(params);
     let space = KeySpace::new(lo, hi, params);
     let (min, max) = (params.min_size.max(1), params.max_size.max(1));
-    // A key of at most 32 bits travels with its ray id in one word, `key << 32 | id`: half
-    // the bytes of a (key, id) pair for the sort to move.
     let key = |id: u32| space.key(&rays[id as usize]);
     if bits <= COUNTING_SORT_MAX_BITS {
         return count_and_cut(ids, bits, (min, max), key);
     }
+    // A key of at most 32 bits travels with its ray id in one word, `key << 32 | id`: half
+    // the bytes of a (key, id) pair for the sort to move.
     if bits <= 32 {
         sort_and_cut(
             ids,

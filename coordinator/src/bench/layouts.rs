@@ -62,7 +62,7 @@ pub struct LayoutResult {
     pub stream_unsplit_node_tests_per_ray: f64,
     /// Node tests per ray of per-ray traversal.
     pub per_ray_node_tests_per_ray: f64,
-    /// Seconds to cluster the rays (keys, radix sort, cut).
+    /// Seconds to cluster the rays (keys, counting or radix sort, cut).
     pub cluster_s: f64,
     /// The streams with each hand-off threshold of `--solo-sweep`, round by round.
     pub solo_sweep: Vec<SoloRun>,
