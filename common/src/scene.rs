@@ -124,6 +124,33 @@ impl Scene {
         (b - a).cross(c - a).normalize_or_zero()
     }
 
+    /// Asks the memory system for what [`Scene::hit_point`] will read of triangle `prim`:
+    /// its positions, normals, texture coordinates and material index, four arrays that a
+    /// wavefront's hits reach in no order. Only a hint (`prefetcht0`); out of range, nothing.
+    #[inline]
+    pub fn prefetch_hit(&self, prim: u32) {
+        use mem_prefetch::prefetch_read_data;
+        let i = prim as usize;
+        let (Some(p), Some(n), Some(uv), Some(m)) = (
+            self.positions.get(i),
+            self.normals.get(i),
+            self.uvs.get(i),
+            self.material_of.get(i),
+        ) else {
+            return;
+        };
+        // Each entry may straddle two cache lines: ask for its first and its last byte.
+        fn both_ends<T: bytemuck::Pod>(v: &T) {
+            let bytes = bytemuck::bytes_of(v);
+            prefetch_read_data::<_, 3>(&bytes[0]);
+            prefetch_read_data::<_, 3>(&bytes[bytes.len() - 1]);
+        }
+        both_ends(p);
+        both_ends(n);
+        both_ends(uv);
+        prefetch_read_data::<_, 3>(m);
+    }
+
     /// The point of triangle `prim` at barycentrics `(b1, b2)` with its attributes.
     pub fn hit_point(&self, prim: u32, b1: f32, b2: f32) -> HitPoint {
         let i = prim as usize;
@@ -160,5 +187,22 @@ impl Scene {
         self.normals.push([n; 3]);
         self.uvs.push([Vec2::ZERO; 3]);
         self.material_of.push(material);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prefetching_a_hit_out_of_range_does_nothing() {
+        let mut scene = Scene::default();
+        scene.prefetch_hit(0);
+        scene.push_flat_triangle([Vec3::ZERO, Vec3::X, Vec3::Y], 0);
+        // Arrays of unequal length (a scene being built) are no reason to panic either.
+        scene.uvs.clear();
+        for prim in [0, 1, u32::MAX] {
+            scene.prefetch_hit(prim);
+        }
     }
 }

@@ -42,6 +42,10 @@ pub struct SceneFacts {
     pub bvh_bytes: usize,
 }
 
+/// How many paths ahead the shade stage prefetches a hit's triangle data (24 did no better
+/// than 8 in one paired run of four renders each).
+const SHADE_PREFETCH_AHEAD: usize = 8;
+
 /// What the trace stages of a pass share.
 struct StageContext<'a> {
     settings: &'a RenderSettings,
@@ -256,7 +260,11 @@ pub fn render_pass(
             break;
         }
 
-        // shade: every live path, in parallel, each touching only its own entries
+        // shade: every live path, in parallel, each touching only its own entries. The hits
+        // are in path order but land anywhere in the scene's triangle arrays: each path
+        // prefetches the triangle of the path a few places ahead, so its loads overlap the
+        // shading in between (5 M triangles: the stage 5–21 % faster in six renders each,
+        // median 12 %, BENCHMARKS.md, sixth session).
         let t = Instant::now();
         states
             .par_iter_mut()
@@ -269,27 +277,42 @@ pub fn render_pass(
                     .zip(shadow_value.par_iter_mut())
                     .zip(has_shadow.par_iter_mut()),
             )
-            .for_each(|((((state, ray), alive), hit), ((sray, svalue), shas))| {
-                *shas = false;
-                if !*alive {
-                    return;
-                }
-                let result = ctx.shade(state, ray, hit);
-                if let Some((r, v)) = result.shadow {
-                    (*sray, *svalue, *shas) = (r, v, true);
-                }
-                match result.next {
-                    Some(next) => *ray = next,
-                    None => *alive = false,
-                }
-            });
+            .enumerate()
+            .for_each(
+                |(i, ((((state, ray), alive), hit), ((sray, svalue), shas)))| {
+                    if let Some(ahead) = hits.get(i + SHADE_PREFETCH_AHEAD)
+                        && ahead.is_hit()
+                    {
+                        ctx.scene.prefetch_hit(ahead.prim);
+                    }
+                    *shas = false;
+                    if !*alive {
+                        return;
+                    }
+                    let result = ctx.shade(state, ray, hit);
+                    if let Some((r, v)) = result.shadow {
+                        (*sray, *svalue, *shas) = (r, v, true);
+                    }
+                    match result.next {
+                        Some(next) => *ray = next,
+                        None => *alive = false,
+                    }
+                },
+            );
         stats.depth(depth).shade_s += t.elapsed().as_secs_f64();
 
         // end: the shadow rays wait for the next batch; the paths that continue form the
         // next depth
         shadow_ids = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
         depth_rays = active.len() as u64;
-        active.retain(|&id| alive[id as usize]);
+        // A retired path's hit is cleared, so the shade stage prefetches nothing for it.
+        active.retain(|&id| {
+            let keep = alive[id as usize];
+            if !keep {
+                hits[id as usize] = Hit::MISS;
+            }
+            keep
+        });
         depth += 1;
     }
     let pass_bytes = states.capacity() * size_of::<PathState>()
