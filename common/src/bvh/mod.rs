@@ -124,6 +124,27 @@ fn leaf_params() -> BvhBuildParams {
     }
 }
 
+/// A traversal's best hit before it starts: nothing found, and nothing accepted beyond the
+/// ray's `t_max`.
+#[inline(always)]
+pub(crate) fn unfound(ray: &Ray) -> Hit {
+    Hit {
+        t: ray.t_max,
+        ..Hit::MISS
+    }
+}
+
+/// The hit a traversal reports from its best: [`Hit::MISS`] (its `t` infinite, not the
+/// ray's `t_max`) when it found nothing.
+#[inline(always)]
+pub(crate) fn reported(best: &Hit) -> Hit {
+    if best.prim == NO_HIT {
+        Hit::MISS
+    } else {
+        *best
+    }
+}
+
 impl Bvh {
     /// Builds the BVH of `tris` (triangle `i` is primitive `i`).
     pub fn build(tris: &[[Vec3; 3]]) -> Bvh {
@@ -172,20 +193,14 @@ impl Bvh {
 
     /// The closest hit of `ray` in `(0, ray.t_max]`, ties going to the smallest primitive id.
     pub fn closest(&self, ray: &Ray, counters: &mut TraceCounters) -> Hit {
-        let mut best = Hit {
-            t: ray.t_max,
-            ..Hit::MISS
-        };
+        let mut best = unfound(ray);
         self.traverse(ray, counters, |_, _| false, &mut best);
-        if best.prim == NO_HIT { Hit::MISS } else { best }
+        reported(&best)
     }
 
     /// Whether anything lies on `ray` in `(0, ray.t_max]`; stops at the first hit found.
     pub fn occluded(&self, ray: &Ray, counters: &mut TraceCounters) -> bool {
-        let mut best = Hit {
-            t: ray.t_max,
-            ..Hit::MISS
-        };
+        let mut best = unfound(ray);
         self.traverse(ray, counters, |_, _| true, &mut best);
         best.prim != NO_HIT
     }
@@ -203,11 +218,7 @@ impl Bvh {
         at_once: usize,
     ) {
         self.interleaved(rays, ids, counters, at_once, false, |k, best| {
-            out[k] = if best.prim == NO_HIT {
-                Hit::MISS
-            } else {
-                *best
-            };
+            out[k] = reported(best);
         });
     }
 
@@ -249,10 +260,7 @@ impl Bvh {
         // whole stack.
         let begin = |k: usize, d: &mut Descent| {
             d.start(0);
-            let best = Hit {
-                t: rays[k].t_max,
-                ..Hit::MISS
-            };
+            let best = unfound(&rays[k]);
             (PreparedRay::new(&rays[k]), best)
         };
         let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))

@@ -31,7 +31,7 @@
 
 use glam::Vec3;
 
-use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, wide};
+use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
 use crate::ray::{Hit, NO_HIT, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -140,7 +140,7 @@ impl Bvh {
     ) {
         self.stream(rays, ids, counters, scratch, false);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
-            *o = if b.prim == NO_HIT { Hit::MISS } else { *b };
+            *o = reported(b);
         }
     }
 
@@ -182,10 +182,7 @@ impl Bvh {
         s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
         for r in &s.gathered {
             s.prepared.push(PreparedRay::new(r));
-            s.best.push(Hit {
-                t: r.t_max,
-                ..Hit::MISS
-            });
+            s.best.push(unfound(r));
             mean += r.dir;
         }
         if self.nodes.is_empty() || n == 0 {
