@@ -20,7 +20,7 @@ mod wide;
 
 pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
 
-use crate::ray::{Hit, NO_HIT, Ray};
+use crate::ray::{Hit, Ray};
 use huge::HugeSlice;
 use wide::{Node4, PreparedRay, WIDEN};
 
@@ -138,11 +138,7 @@ pub(crate) fn unfound(ray: &Ray) -> Hit {
 /// ray's `t_max`) when it found nothing.
 #[inline(always)]
 pub(crate) fn reported(best: &Hit) -> Hit {
-    if best.prim == NO_HIT {
-        Hit::MISS
-    } else {
-        *best
-    }
+    if best.is_hit() { *best } else { Hit::MISS }
 }
 
 impl Bvh {
@@ -202,7 +198,7 @@ impl Bvh {
     pub fn occluded(&self, ray: &Ray, counters: &mut TraceCounters) -> bool {
         let mut best = unfound(ray);
         self.traverse(ray, counters, |_, _| true, &mut best);
-        best.prim != NO_HIT
+        best.is_hit()
     }
 
     /// Closest hits of the rays `ids` (indices into `rays`; `out[k]` receives the hit of
@@ -233,7 +229,7 @@ impl Bvh {
         at_once: usize,
     ) {
         self.interleaved(rays, ids, counters, at_once, true, |k, best| {
-            out[k] = best.prim != NO_HIT;
+            out[k] = best.is_hit();
         });
     }
 
@@ -434,6 +430,7 @@ mod tests {
     use super::*;
     use crate::intersect::ShearedRay;
     use crate::procedural::cornell_spheres;
+    use crate::ray::NO_HIT;
     use crate::rng::PathKey;
 
     /// The closest hit by testing every triangle, with the same tie rule.

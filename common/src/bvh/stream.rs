@@ -32,7 +32,7 @@
 use glam::Vec3;
 
 use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
-use crate::ray::{Hit, NO_HIT, Ray};
+use crate::ray::{Hit, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
 pub struct StreamScratch {
@@ -156,7 +156,7 @@ impl Bvh {
     ) {
         self.stream(rays, ids, counters, scratch, true);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
-            *o = b.prim != NO_HIT;
+            *o = b.is_hit();
         }
     }
 
@@ -320,7 +320,7 @@ impl Bvh {
                     busy = true;
                     continue;
                 }
-                if any_hit && best.prim != NO_HIT {
+                if any_hit && best.is_hit() {
                     best.t = FINISHED;
                 }
                 *ray = None;
