@@ -17,6 +17,8 @@ use obvhs::{BvhBuildParams, triangle::Triangle};
 mod huge;
 mod stream;
 mod wide;
+#[cfg(target_arch = "x86_64")]
+mod wide_avx;
 
 pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
 

@@ -31,7 +31,16 @@
 
 use glam::Vec3;
 
-use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
+use std::ops::Range;
+
+#[cfg(target_arch = "x86_64")]
+use pulp::x86::V3;
+
+#[cfg(target_arch = "x86_64")]
+use super::wide_avx::{self, Node4x2};
+use super::{
+    Bvh, Descent, LeafTri, Node4, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide,
+};
 use crate::ray::{Hit, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -60,6 +69,13 @@ pub struct StreamScratch {
     /// Where the node tests go, added up over every stream this scratch traces (the
     /// benchmark reads them from a fresh scratch).
     pub tally: StreamTally,
+    /// Whether the filter tests two rays per instruction where the CPU has AVX2 (the
+    /// default); false keeps the portable test, for the benchmark's comparison. Either way
+    /// the results are the same bits.
+    pub pair_filter: bool,
+    /// The eight-lane token, when this CPU has AVX2.
+    #[cfg(target_arch = "x86_64")]
+    simd: Option<V3>,
 }
 
 /// Node tests of stream traversal by where they are made. The rest of a stream's node tests
@@ -108,6 +124,82 @@ impl StreamScratch {
     }
 }
 
+impl StreamScratch {
+    /// Filters the rays of arena entries `list` through `node`'s four child boxes: sets
+    /// each entry's entered-lane mask and entry distances (`masks`, `nears`, by position in
+    /// the list; zero for a ray no longer live) and returns the lanes entered by any.
+    fn filter(&mut self, node: &Node4, list: Range<usize>, counters: &mut TraceCounters) -> u32 {
+        self.masks.clear();
+        self.masks.resize(list.len(), 0);
+        self.nears.clear();
+        self.nears.resize(list.len(), [0.0; 4]);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(simd) = self.simd.filter(|_| self.pair_filter) {
+            return simd.vectorize(|| self.filter_pairs(simd, node, list, counters));
+        }
+        let mut entered = 0;
+        for (j, k) in list.enumerate() {
+            if let Some(i) = self.live(k) {
+                counters.node_tests += u64::from(node.valid.count_ones());
+                entered |= self.enter(j, i, node);
+            }
+        }
+        entered
+    }
+
+    /// The portable node test of ray `i`, written at list position `j`; its mask.
+    #[inline(always)]
+    fn enter(&mut self, j: usize, i: usize, node: &Node4) -> u32 {
+        let (mask, near) = self.prepared[i].enter4(node, self.best[i].t);
+        self.masks[j] = mask as u8;
+        self.nears[j] = near.to_array();
+        mask
+    }
+
+    /// [`StreamScratch::filter`] with the live rays tested two at a time in eight lanes
+    /// (`wide_avx.rs`): the same masks and distances, bit for bit.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn filter_pairs(
+        &mut self,
+        simd: V3,
+        node: &Node4,
+        list: Range<usize>,
+        counters: &mut TraceCounters,
+    ) -> u32 {
+        let both = Node4x2::new(simd, node);
+        let tests = u64::from(node.valid.count_ones());
+        let mut entered = 0;
+        // A live ray waiting for a second one: (list position, ray).
+        let mut waiting = None;
+        for (j, k) in list.enumerate() {
+            let Some(i) = self.live(k) else {
+                continue;
+            };
+            counters.node_tests += tests;
+            if !self.prepared[i].pairs() {
+                entered |= self.enter(j, i, node);
+                continue;
+            }
+            let Some((j0, i0)) = waiting.take() else {
+                waiting = Some((j, i));
+                continue;
+            };
+            let (first, second) = (&self.prepared[i0], &self.prepared[i]);
+            let [a, b] = first.enter4_pair(second, simd, &both, self.best[i0].t, self.best[i].t);
+            for (j, (mask, near)) in [(j0, a), (j, b)] {
+                self.masks[j] = mask as u8;
+                self.nears[j] = near;
+                entered |= mask;
+            }
+        }
+        if let Some((j, i)) = waiting {
+            entered |= self.enter(j, i, node);
+        }
+        entered
+    }
+}
+
 impl Default for StreamScratch {
     fn default() -> Self {
         StreamScratch {
@@ -122,6 +214,9 @@ impl Default for StreamScratch {
             slot_rays: Vec::new(),
             solo_below: SOLO_BELOW,
             interleave: INTERLEAVE,
+            pair_filter: true,
+            #[cfg(target_arch = "x86_64")]
+            simd: wide_avx::token(),
             tally: StreamTally::default(),
         }
     }
@@ -245,24 +340,8 @@ impl Bvh {
             }
             let node = &self.nodes[child as usize];
             counters.node_fetches += 1;
-            // Filter the list's rays through the four child boxes at once.
-            s.masks.clear();
-            s.nears.clear();
             let tests_before = counters.node_tests;
-            let mut entered = 0u32;
-            for k in start..start + len {
-                let (mask, near) = match s.live(k) {
-                    Some(i) => {
-                        counters.node_tests += u64::from(node.valid.count_ones());
-                        let (mask, near) = s.prepared[i].enter4(node, s.best[i].t);
-                        (mask, near.to_array())
-                    }
-                    None => (0, [0.0; 4]),
-                };
-                entered |= mask;
-                s.masks.push(mask as u8);
-                s.nears.push(near);
-            }
+            let entered = s.filter(node, start..start + len, counters);
             let tests = counters.node_tests - tests_before;
             s.tally.filter_node_tests += tests;
             if entered.count_ones() <= 1 {

@@ -143,10 +143,10 @@ pub(super) fn lanes_by(mut mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
 
 /// A ray with the quantities the node test needs, computed once and splatted to four lanes.
 pub(super) struct PreparedRay {
-    origin: [Vec4; 3],
-    inv_dir: [Vec4; 3],
+    pub(super) origin: [Vec4; 3],
+    pub(super) inv_dir: [Vec4; 3],
     /// Axes along which the direction is zero.
-    parallel: [bool; 3],
+    pub(super) parallel: [bool; 3],
     pub sheared: ShearedRay,
 }
 

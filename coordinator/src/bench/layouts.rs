@@ -107,6 +107,9 @@ pub struct BoundsRound {
     pub cold_stream: f64,
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
+    /// The clustering's streams with the portable node filter (one ray per instruction, not
+    /// two: [`StreamScratch::pair_filter`] off), traced just before `cold_stream`.
+    pub portable_stream: f64,
     /// Streams of the mean cluster size, the rays in endpoint order.
     pub endpoint_stream: f64,
     /// Node fetches per ray of those streams.
@@ -158,6 +161,8 @@ fn bounds(
     let seq: Vec<u32> = (0..n as u32).collect();
     let mut out = vec![Hit::MISS; n];
     let mut scratch = StreamScratch::default();
+    let mut portable = StreamScratch::default();
+    portable.pair_filter = false;
     let time = |f: &mut dyn FnMut()| {
         let start = Instant::now();
         f();
@@ -197,6 +202,13 @@ fn bounds(
                 bvh.closest_stream(&by_end, ids, out, &mut fetches, &mut scratch);
             }
         });
+        let portable_stream = time(&mut || {
+            for cl in &clustering.clusters {
+                let range = cl.start as usize..(cl.start + cl.len) as usize;
+                let (ids, out) = (&seq[range.clone()], &mut out[range]);
+                bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut portable);
+            }
+        });
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         for cl in &clustering.clusters {
             let range = cl.start as usize..(cl.start + cl.len) as usize;
@@ -214,6 +226,7 @@ fn bounds(
             endpoint_interleaved: rate(endpoint_interleaved),
             cold_stream: rate(cold_stream),
             hot_stream: rate(hot_stream),
+            portable_stream: rate(portable_stream),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
         });
