@@ -456,7 +456,8 @@ mod tests {
     }
 
     /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
-    /// thresholds and one to eight descents at once: closest hits and occlusion of the stream equal the per-ray ones.
+    /// thresholds, one to eight descents at once and both filters: closest hits and
+    /// occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
@@ -468,6 +469,8 @@ mod tests {
             // with handed-over rays traced one by one or several at once.
             scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX][seed as usize];
             scratch.interleave = [1, INTERLEAVE, 1, 3][seed as usize];
+            // The filter two rays at once (where the CPU has AVX2) and one at a time.
+            scratch.pair_filter = seed != 2;
             let rays = hard_rays(&scene, 250_000, seed);
             for (c, chunk) in (0..rays.len() as u32)
                 .collect::<Vec<_>>()
