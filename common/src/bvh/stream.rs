@@ -6,8 +6,9 @@
 //! traversal, so the closest hit is exactly the per-ray one (tie rule included); only the
 //! order of visits changes, which the exactness of the tests makes irrelevant.
 //!
-//! At a node each live ray is tested against the node's four child boxes at once, and each
-//! entered child gets the list of its rays. Children are visited nearer-first along the
+//! At a node each live ray is tested against the node's four child boxes at once (two rays
+//! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
+//! list of its rays. Children are visited nearer-first along the
 //! cluster's mean direction. The lists live in one arena: a stack entry names its child's
 //! list, the lists of one node's children are appended farthest first, and popping an entry
 //! truncates the arena to that list's end (everything beyond belongs to finished subtrees).
