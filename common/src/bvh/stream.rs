@@ -8,9 +8,8 @@
 //!
 //! At a node each live ray is tested against the node's four child boxes at once (two rays
 //! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
-//! list of its rays. Children are visited nearer-first along the
-//! cluster's mean direction. The lists live in one arena: a stack entry names its child's
-//! list, the lists of one node's children are appended farthest first, and popping an entry
+//! list of its rays. Children are visited nearer-first along the cluster's mean direction.
+//! The lists live in one arena: a stack entry names its child's list, the lists of one node's children are appended farthest first, and popping an entry
 //! truncates the arena to that list's end (everything beyond belongs to finished subtrees).
 //!
 //! Two rules keep a stream from doing more work than per-ray traversal:
@@ -30,10 +29,9 @@
 //! next, and the stream each child it pushes, so the fetches run while other work goes on.
 //! Prefetches are hints: they change no result.
 
-use glam::Vec3;
-
 use std::ops::Range;
 
+use glam::Vec3;
 #[cfg(target_arch = "x86_64")]
 use pulp::x86::V3;
 
@@ -123,9 +121,7 @@ impl StreamScratch {
         let i = ray as usize;
         (near <= self.best[i].t * WIDEN).then_some(i)
     }
-}
 
-impl StreamScratch {
     /// Filters the rays of arena entries `list` through `node`'s four child boxes: sets
     /// each entry's entered-lane mask and entry distances (`masks`, `nears`, by position in
     /// the list; zero for a ray no longer live) and returns the lanes entered by any.
