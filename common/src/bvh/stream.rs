@@ -9,8 +9,9 @@
 //! At a node each live ray is tested against the node's four child boxes at once (two rays
 //! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
 //! list of its rays. Children are visited nearer-first along the cluster's mean direction.
-//! The lists live in one arena: a stack entry names its child's list, the lists of one node's children are appended farthest first, and popping an entry
-//! truncates the arena to that list's end (everything beyond belongs to finished subtrees).
+//! The lists live in one arena: a stack entry names its child's list, the lists of one
+//! node's children are appended farthest first, and popping an entry truncates the arena to
+//! that list's end (everything beyond belongs to finished subtrees).
 //!
 //! Two rules keep a stream from doing more work than per-ray traversal:
 //! - Each list entry keeps the ray's entry distance into the child, and a ray whose best hit
