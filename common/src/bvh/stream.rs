@@ -149,8 +149,14 @@ impl StreamScratch {
     #[inline(always)]
     fn enter(&mut self, j: usize, i: usize, node: &Node4) -> u32 {
         let (mask, near) = self.prepared[i].enter4(node, self.best[i].t);
+        self.write(j, mask, near.to_array())
+    }
+
+    /// Writes a node test's mask and entry distances at list position `j`; the mask.
+    #[inline(always)]
+    fn write(&mut self, j: usize, mask: u32, near: [f32; 4]) -> u32 {
         self.masks[j] = mask as u8;
-        self.nears[j] = near.to_array();
+        self.nears[j] = near;
         mask
     }
 
@@ -186,9 +192,7 @@ impl StreamScratch {
             let (first, second) = (&self.prepared[i0], &self.prepared[i]);
             let [a, b] = first.enter4_pair(second, simd, &both, self.best[i0].t, self.best[i].t);
             for (j, (mask, near)) in [(j0, a), (j, b)] {
-                self.masks[j] = mask as u8;
-                self.nears[j] = near;
-                entered |= mask;
+                entered |= self.write(j, mask, near);
             }
         }
         if let Some((j, i)) = waiting {
