@@ -129,6 +129,10 @@ pub struct ModeResult {
     /// Against the unsorted wavefront of the same round, one ratio per round (the two ran
     /// one after the other, so a burst of load on the machine hits both alike).
     pub paired: Option<PairedRatios>,
+    /// Against both unsorted wavefronts of the round (`wavefront` and `wavefront-again`, the
+    /// geometric mean of their rays/s), when both ran: the yardstick's own noise then adds
+    /// half the variance to each ratio that one wavefront adds.
+    pub paired_both: Option<PairedRatios>,
     /// The full statistics of the render.
     pub stats: RenderStats,
 }
@@ -142,6 +146,31 @@ pub struct PairedRatios {
     pub trace: Vec<f64>,
     /// Trace phase of the closest-hit rays, per depth (`[depth][round]`).
     pub depth_trace: Vec<Vec<f64>>,
+}
+
+/// One row per scene and mode of the paired ratios `of` gives, where it gives any.
+fn paired_rows(
+    md: &mut String,
+    report: &BenchReport,
+    of: impl Fn(&ModeResult) -> Option<&PairedRatios>,
+) {
+    let cell = |v: Option<&Vec<f64>>| v.map_or("n/a".into(), |v| ratio_cell(v));
+    for s in &report.scenes {
+        for m in &s.modes {
+            let Some(p) = of(m) else {
+                continue;
+            };
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} |\n",
+                s.scene,
+                m.mode,
+                cell(Some(&p.end_to_end)),
+                cell(Some(&p.trace)),
+                cell(p.depth_trace.get(1)),
+                cell(p.depth_trace.get(2)),
+            ));
+        }
+    }
 }
 
 /// `median [lowest, highest]` of ratios, or "n/a" for none.
@@ -166,7 +195,10 @@ fn median(v: &[f64]) -> f64 {
 }
 
 /// Rays/s of a render: end to end, trace phase, and per depth of its closest-hit rays.
-fn speeds(stats: &RenderStats) -> (f64, f64, Vec<f64>) {
+type Speeds = (f64, f64, Vec<f64>);
+
+/// The [`Speeds`] of a render.
+fn speeds(stats: &RenderStats) -> Speeds {
     let (rays, traverse_s) = stats.depths.iter().fold((0u64, 0f64), |(r, t), d| {
         (
             r + d.closest.rays + d.shadow.rays,
@@ -185,18 +217,29 @@ fn speeds(stats: &RenderStats) -> (f64, f64, Vec<f64>) {
     )
 }
 
-/// The paired ratios of `runs` (one per round) against `base` (the wavefront's, same rounds).
-fn paired(runs: &[render::RenderOutput], base: &[render::RenderOutput]) -> PairedRatios {
+/// The paired ratios of `runs` (one per round) against `bases` (runs of the yardstick, the
+/// same rounds): per round against the geometric mean of the bases' speeds in that round.
+fn paired(runs: &[Speeds], bases: &[&[Speeds]]) -> PairedRatios {
+    let mean = |v: &mut dyn Iterator<Item = f64>| {
+        let (sum, n) = v.fold((0.0, 0), |(s, n), x: f64| (s + x.ln(), n + 1));
+        (sum / f64::from(n)).exp()
+    };
     let mut p = PairedRatios::default();
-    for (r, b) in runs.iter().zip(base) {
-        let ((re, rt, rd), (be, bt, bd)) = (speeds(&r.stats), speeds(&b.stats));
-        p.end_to_end.push(re / be);
-        p.trace.push(rt / bt);
-        for (d, (x, y)) in rd.iter().zip(&bd).enumerate() {
+    for (round, (re, rt, rd)) in runs.iter().enumerate() {
+        let of_round = || bases.iter().map(move |b| &b[round]);
+        p.end_to_end.push(re / mean(&mut of_round().map(|b| b.0)));
+        p.trace.push(rt / mean(&mut of_round().map(|b| b.1)));
+        for (d, x) in rd.iter().enumerate() {
+            let Some(y) = of_round()
+                .map(|b| b.2.get(d).copied())
+                .collect::<Option<Vec<_>>>()
+            else {
+                break;
+            };
             if p.depth_trace.len() <= d {
                 p.depth_trace.push(Vec::new());
             }
-            p.depth_trace[d].push(x / y);
+            p.depth_trace[d].push(x / mean(&mut y.into_iter()));
         }
     }
     p
@@ -381,16 +424,30 @@ fn bench_scene(
             runs[k].push(out);
         }
     }
-    let ratios: Vec<Option<PairedRatios>> = configs
+    let speeds_of: Vec<Vec<Speeds>> = runs
         .iter()
-        .zip(&runs)
+        .map(|r| r.iter().map(|o| speeds(&o.stats)).collect())
+        .collect();
+    let at = |name: &str| configs.iter().position(|c| c.0 == name);
+    let (wavefront, again) = (at("wavefront"), at("wavefront-again"));
+    let ratios: Vec<(Option<PairedRatios>, Option<PairedRatios>)> = configs
+        .iter()
+        .zip(&speeds_of)
         .map(|(&(label, mode, ..), r)| {
-            let wavefront = configs.iter().position(|c| c.0 == "wavefront")?;
             // Classic mode's trace phase is not separable from its shading.
-            (label != "wavefront" && mode != Mode::Classic).then(|| paired(r, &runs[wavefront]))
+            let Some(w) = wavefront.filter(|_| label != "wavefront" && mode != Mode::Classic)
+            else {
+                return (None, None);
+            };
+            let both = again
+                .filter(|_| label != "wavefront-again")
+                .map(|a| paired(r, &[&speeds_of[w], &speeds_of[a]]));
+            (Some(paired(r, &[&speeds_of[w]])), both)
         })
         .collect();
-    for ((&(label, mode, _, _), mut runs), paired) in configs.iter().zip(runs).zip(ratios) {
+    for ((&(label, mode, _, _), mut runs), (paired, paired_both)) in
+        configs.iter().zip(runs).zip(ratios)
+    {
         runs.sort_by(|a, b| a.stats.totals.render_s.total_cmp(&b.stats.totals.render_s));
         let out = runs.swap_remove(runs.len() / 2);
         let stats = out.stats;
@@ -406,6 +463,7 @@ fn bench_scene(
             trace_rays_per_s: (mode != Mode::Classic).then_some(trace),
             cluster_s,
             paired,
+            paired_both,
             stats,
         });
         images.push(out.film.pixels());
@@ -526,22 +584,14 @@ fn markdown(report: &BenchReport) -> String {
         return md;
     }
     md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered again in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
-    let cell = |v: Option<&Vec<f64>>| v.map_or("n/a".into(), |v| ratio_cell(v));
-    for s in &report.scenes {
-        for m in &s.modes {
-            let Some(p) = &m.paired else {
-                continue;
-            };
-            md.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} |\n",
-                s.scene,
-                m.mode,
-                cell(Some(&p.end_to_end)),
-                cell(Some(&p.trace)),
-                cell(p.depth_trace.get(1)),
-                cell(p.depth_trace.get(2)),
-            ));
-        }
+    paired_rows(&mut md, report, |m| m.paired.as_ref());
+    if report
+        .scenes
+        .iter()
+        .any(|s| s.modes.iter().any(|m| m.paired_both.is_some()))
+    {
+        md.push_str("\nPaired against both unsorted wavefronts of the round: per round the ratio of rays/s to the geometric mean of `wavefront`'s and `wavefront-again`'s, median over the rounds [lowest, highest]. The yardstick's own noise adds half the variance to these ratios that it adds to those above:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
+        paired_rows(&mut md, report, |m| m.paired_both.as_ref());
     }
     md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
@@ -713,5 +763,30 @@ mod tests {
             err.to_string().contains("no configuration \"streamed\""),
             "{err}"
         );
+    }
+
+    #[test]
+    fn paired_ratios_divide_by_the_geometric_mean_of_the_rounds_yardsticks() {
+        let close = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12)
+        };
+        // Two rounds; the second wavefront run (again) is faster in round 0, slower in 1.
+        let runs: Vec<Speeds> = vec![(6.0, 12.0, vec![3.0, 6.0]), (6.0, 12.0, vec![3.0, 6.0])];
+        let wavefront: Vec<Speeds> = vec![(2.0, 4.0, vec![1.0, 2.0]), (3.0, 3.0, vec![1.0, 4.0])];
+        let again: Vec<Speeds> = vec![(8.0, 16.0, vec![4.0, 8.0]), (3.0, 12.0, vec![1.0, 1.0])];
+        let one = paired(&runs, &[&wavefront]);
+        assert!(close(&one.end_to_end, &[3.0, 2.0]), "{one:?}");
+        assert!(close(&one.trace, &[3.0, 4.0]), "{one:?}");
+        assert!(close(&one.depth_trace[1], &[3.0, 1.5]), "{one:?}");
+        let both = paired(&runs, &[&wavefront, &again]);
+        // sqrt(2 * 8) = 4, sqrt(3 * 3) = 3; sqrt(4 * 16) = 8, sqrt(3 * 12) = 6.
+        assert!(close(&both.end_to_end, &[1.5, 2.0]), "{both:?}");
+        assert!(close(&both.trace, &[1.5, 2.0]), "{both:?}");
+        assert!(close(&both.depth_trace[0], &[1.5, 3.0]), "{both:?}");
+        assert!(close(&both.depth_trace[1], &[1.5, 3.0]), "{both:?}");
+        // A depth the yardstick did not reach has no ratio.
+        let shallow: Vec<Speeds> = vec![(1.0, 1.0, vec![1.0]), (1.0, 1.0, vec![1.0])];
+        let cut = paired(&runs, &[&wavefront, &shallow]);
+        assert_eq!(cut.depth_trace.len(), 1, "{cut:?}");
     }
 }
