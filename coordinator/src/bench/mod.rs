@@ -220,15 +220,12 @@ fn speeds(stats: &RenderStats) -> Speeds {
 /// The paired ratios of `runs` (one per round) against `bases` (runs of the yardstick, the
 /// same rounds): per round against the geometric mean of the bases' speeds in that round.
 fn paired(runs: &[Speeds], bases: &[&[Speeds]]) -> PairedRatios {
-    let mean = |v: &mut dyn Iterator<Item = f64>| {
-        let (sum, n) = v.fold((0.0, 0), |(s, n), x: f64| (s + x.ln(), n + 1));
-        (sum / f64::from(n)).exp()
-    };
     let mut p = PairedRatios::default();
     for (round, (re, rt, rd)) in runs.iter().enumerate() {
         let of_round = || bases.iter().map(move |b| &b[round]);
-        p.end_to_end.push(re / mean(&mut of_round().map(|b| b.0)));
-        p.trace.push(rt / mean(&mut of_round().map(|b| b.1)));
+        p.end_to_end
+            .push(re / geometric_mean(of_round().map(|b| b.0)));
+        p.trace.push(rt / geometric_mean(of_round().map(|b| b.1)));
         for (d, x) in rd.iter().enumerate() {
             let Some(y) = of_round()
                 .map(|b| b.2.get(d).copied())
@@ -239,10 +236,18 @@ fn paired(runs: &[Speeds], bases: &[&[Speeds]]) -> PairedRatios {
             if p.depth_trace.len() <= d {
                 p.depth_trace.push(Vec::new());
             }
-            p.depth_trace[d].push(x / mean(&mut y.into_iter()));
+            p.depth_trace[d].push(x / geometric_mean(y));
         }
     }
     p
+}
+
+/// The geometric mean of `v` (NaN if empty).
+fn geometric_mean(v: impl IntoIterator<Item = f64>) -> f64 {
+    let (sum, n) = v
+        .into_iter()
+        .fold((0.0, 0), |(s, n), x| (s + x.ln(), n + 1));
+    (sum / f64::from(n)).exp()
 }
 
 /// One scene.
