@@ -148,12 +148,15 @@ pub struct PairedRatios {
     pub depth_trace: Vec<Vec<f64>>,
 }
 
-/// One row per scene and mode of the paired ratios `of` gives, where it gives any.
-fn paired_rows(
+/// A table of paired ratios under `caption`: one row per scene and mode of the ratios `of`
+/// gives, where it gives any.
+fn paired_table(
     md: &mut String,
     report: &BenchReport,
+    caption: &str,
     of: impl Fn(&ModeResult) -> Option<&PairedRatios>,
 ) {
+    md.push_str(&format!("\n{caption}:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n"));
     let cell = |v: Option<&Vec<f64>>| v.map_or("n/a".into(), |v| ratio_cell(v));
     for s in &report.scenes {
         for m in &s.modes {
@@ -588,15 +591,23 @@ fn markdown(report: &BenchReport) -> String {
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
     }
-    md.push_str("\nPaired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered again in the round, so its spread is the noise of the others:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
-    paired_rows(&mut md, report, |m| m.paired.as_ref());
+    paired_table(
+        &mut md,
+        report,
+        "Paired against the unsorted wavefront: per round the ratio of rays/s to the wavefront's of the same round, median over the rounds [lowest, highest]; `wavefront-again` is the same wavefront rendered again in the round, so its spread is the noise of the others",
+        |m| m.paired.as_ref(),
+    );
     if report
         .scenes
         .iter()
         .any(|s| s.modes.iter().any(|m| m.paired_both.is_some()))
     {
-        md.push_str("\nPaired against both unsorted wavefronts of the round: per round the ratio of rays/s to the geometric mean of `wavefront`'s and `wavefront-again`'s, median over the rounds [lowest, highest]. The yardstick's own noise adds half the variance to these ratios that it adds to those above:\n\n| scene | mode | end to end | trace phase | trace, depth 1 | trace, depth 2 |\n|---|---|---|---|---|---|\n");
-        paired_rows(&mut md, report, |m| m.paired_both.as_ref());
+        paired_table(
+            &mut md,
+            report,
+            "Paired against both unsorted wavefronts of the round: per round the ratio of rays/s to the geometric mean of `wavefront`'s and `wavefront-again`'s, median over the rounds [lowest, highest]. The yardstick's own noise adds half the variance to these ratios that it adds to those above",
+            |m| m.paired_both.as_ref(),
+        );
     }
     md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
     for s in &report.scenes {
