@@ -6,12 +6,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 tag=${1:-latest}
 target=x86_64-unknown-linux-gnu
-RUSTFLAGS='-C target-feature=+crt-static' \
+# The images carry stripped binaries, so the release profile's line tables (for profiling on
+# the host) are not generated for them.
+RUSTFLAGS='-C target-feature=+crt-static' CARGO_PROFILE_RELEASE_DEBUG=false \
     cargo build --release --target "$target" -p clustrace-coordinator -p clustrace-worker
 ctx=$(mktemp -d)
 trap 'rm -rf "$ctx"' EXIT
 for bin in clustrace clustrace-worker; do
-    # Line tables are for profiling on the host; the images carry stripped binaries.
     strip -o "$ctx/$bin" "target/$target/release/$bin"
 done
 docker build --quiet -f deploy/Dockerfile.coordinator -t "clustrace-coordinator:$tag" "$ctx" >/dev/null

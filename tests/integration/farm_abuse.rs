@@ -143,9 +143,10 @@ fn a_full_farm_refuses_more_workers_by_name() {
 
 #[test]
 fn one_connection_cannot_open_more_streams_than_its_bound() {
+    let hello_timeout = Duration::from_secs(2);
     let s = server(FarmConfig {
         max_streams_per_connection: 2,
-        hello_timeout: Duration::from_secs(2),
+        hello_timeout,
         ..FarmConfig::default()
     });
     s.rt.block_on(async {
@@ -154,14 +155,16 @@ fn one_connection_cannot_open_more_streams_than_its_bound() {
         let req = move || pb::SceneRequest {
             scene_hash: hash.clone(),
         };
-        // Two streams that hold their slots until the hello timeout closes them.
+        // Two streams that hold their slots until the hello timeout closes them: no slot
+        // frees before `opened + hello_timeout`.
+        let opened = Instant::now();
         let mut holders = Vec::new();
         for _ in 0..2 {
             let mut c = c.clone();
             holders.push(tokio::spawn(async move {
                 let (_tx, rx) = tokio::sync::mpsc::channel::<pb::WorkerMessage>(1);
                 let r = c.work(ReceiverStream::new(rx)).await;
-                (r.err().map(|e| e.code()), Instant::now())
+                r.err().map(|e| e.code())
             }));
         }
         tokio::time::sleep(Duration::from_millis(300)).await;
@@ -183,16 +186,15 @@ fn one_connection_cannot_open_more_streams_than_its_bound() {
             .expect("the third call ends")
             .expect("task");
         assert!(ok, "the third call is served once a stream frees");
-        let mut freed = Vec::new();
         for h in holders {
-            let (code, at) = h.await.expect("task");
-            assert_eq!(code, Some(Code::DeadlineExceeded));
-            freed.push(at);
+            assert_eq!(h.await.expect("task"), Some(Code::DeadlineExceeded));
         }
-        let first_free = freed.into_iter().min().expect("two");
+        // Measured against the server's timeout, not against when the holders' tasks saw
+        // their streams end: the client may poll the third call's task before theirs.
         assert!(
-            third_at >= first_free,
-            "the third stream started before a slot was free"
+            third_at >= opened + hello_timeout,
+            "the third stream started before a slot was free ({:?} after the holders opened)",
+            third_at - opened
         );
     });
 }
