@@ -2,7 +2,8 @@
 //! ray against a node's four child boxes at once (glam's `Vec4`, SSE2 on x86_64).
 //!
 //! The four-wide test computes, lane by lane, exactly the operations of the one-box test it
-//! replaced (same subtractions, products, comparisons and selects in the same order), so
+//! replaced (same subtractions, products, comparisons and selects in the same order, a
+//! comparison and its select done by one `min` or `max` where the two agree), so
 //! each lane's answer is the scalar test's answer bit for bit, and the test stays as
 //! conservative as the module documentation of [`super`] requires.
 
@@ -141,6 +142,29 @@ pub(super) fn lanes_by(mut mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
     (order, n)
 }
 
+/// `x < y ? x : y`, lane by lane: `y` where either is NaN, `x` where they are equal (so
+/// `-0` against `+0` keeps `x`'s sign). That is the select of a less-than comparison, the
+/// form the node test was written in; on x86_64 it is glam's `min`, one `minps` (whose
+/// rules these are) instead of a comparison and three bit operations (SSE2 has no blend).
+/// A test pins the rules, should glam's `min` change.
+#[inline(always)]
+pub(super) fn lesser(x: Vec4, y: Vec4) -> Vec4 {
+    #[cfg(target_arch = "x86_64")]
+    return x.min(y);
+    #[cfg(not(target_arch = "x86_64"))]
+    Vec4::select(x.cmplt(y), x, y)
+}
+
+/// `x > y ? x : y`, lane by lane, with [`lesser`]'s rules for NaN and equal lanes; glam's
+/// `max`, one `maxps`, on x86_64.
+#[inline(always)]
+pub(super) fn greater(x: Vec4, y: Vec4) -> Vec4 {
+    #[cfg(target_arch = "x86_64")]
+    return x.max(y);
+    #[cfg(not(target_arch = "x86_64"))]
+    Vec4::select(x.cmpgt(y), x, y)
+}
+
 /// A ray with the quantities the node test needs, computed once and splatted to four lanes.
 pub(super) struct PreparedRay {
     pub(super) origin: [Vec4; 3],
@@ -185,11 +209,10 @@ impl PreparedRay {
             }
             let a = (node.min[axis] - o) * self.inv_dir[axis];
             let b = (node.max[axis] - o) * self.inv_dir[axis];
-            let swap = a.cmpgt(b);
-            let near = Vec4::select(swap, b, a);
-            let far = Vec4::select(swap, a, b) * widen;
-            t0 = Vec4::select(near.cmpgt(t0), near, t0);
-            t1 = Vec4::select(far.cmplt(t1), far, t1);
+            let near = lesser(b, a);
+            let far = greater(a, b) * widen;
+            t0 = greater(near, t0);
+            t1 = lesser(far, t1);
         }
         // The best distance itself is widened too: a hit exactly at `t_max` is kept.
         let entered = t0.cmple(t1 * widen) & !outside;
@@ -283,6 +306,34 @@ mod tests {
             agreed > 10_000,
             "the boxes are entered often enough to test: {agreed}"
         );
+    }
+
+    /// The node test's `min` and `max` are the selects of their comparisons, NaN and signed
+    /// zeros included: where the comparison fails, the second operand.
+    #[test]
+    fn lesser_and_greater_select_like_their_comparisons() {
+        let values = [
+            f32::NAN,
+            -0.0,
+            0.0,
+            1.0,
+            -1.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        for &x in &values {
+            for &y in &values {
+                let (xs, ys) = (Vec4::splat(x), Vec4::splat(y));
+                let lt = if x < y { x } else { y };
+                let gt = if x > y { x } else { y };
+                assert_eq!(lesser(xs, ys).x.to_bits(), lt.to_bits(), "lesser({x}, {y})");
+                assert_eq!(
+                    greater(xs, ys).x.to_bits(),
+                    gt.to_bits(),
+                    "greater({x}, {y})"
+                );
+            }
+        }
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! portable test (`wide.rs`) serves one.
 //!
 //! Each lane computes exactly the portable test's operations (the same subtractions,
-//! products, comparisons and selects in the same order; no fused multiply-add), so each
+//! products, comparisons and selects in the same order, as `vminps` and `vmaxps` where the
+//! portable test has `minps` and `maxps`; no fused multiply-add), so each
 //! ray's mask and entry distances are the portable test's bit for bit. A ray that does not
 //! move along some axis takes the portable test, which decides that axis exactly.
 //!
@@ -13,7 +14,7 @@
 
 use glam::Vec4;
 use pulp::x86::V3;
-use std::arch::x86_64::{__m128, __m256, _CMP_GT_OQ, _CMP_LE_OQ, _CMP_LT_OQ};
+use std::arch::x86_64::{__m128, __m256, _CMP_LE_OQ};
 
 use super::WIDEN;
 use super::wide::{Node4, PreparedRay};
@@ -81,11 +82,10 @@ impl PreparedRay {
             let inv = pair(simd, self.inv_dir[axis], other.inv_dir[axis]);
             let a = avx._mm256_mul_ps(avx._mm256_sub_ps(node.min[axis], o), inv);
             let b = avx._mm256_mul_ps(avx._mm256_sub_ps(node.max[axis], o), inv);
-            let swap = avx._mm256_cmp_ps::<_CMP_GT_OQ>(a, b);
-            let near = avx._mm256_blendv_ps(a, b, swap);
-            let far = avx._mm256_mul_ps(avx._mm256_blendv_ps(b, a, swap), widen);
-            t0 = avx._mm256_blendv_ps(t0, near, avx._mm256_cmp_ps::<_CMP_GT_OQ>(near, t0));
-            t1 = avx._mm256_blendv_ps(t1, far, avx._mm256_cmp_ps::<_CMP_LT_OQ>(far, t1));
+            let near = avx._mm256_min_ps(b, a);
+            let far = avx._mm256_mul_ps(avx._mm256_max_ps(a, b), widen);
+            t0 = avx._mm256_max_ps(near, t0);
+            t1 = avx._mm256_min_ps(far, t1);
         }
         let entered = avx._mm256_cmp_ps::<_CMP_LE_OQ>(t0, avx._mm256_mul_ps(t1, widen));
         let bits = avx._mm256_movemask_ps(entered) as u32;
