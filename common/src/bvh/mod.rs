@@ -16,11 +16,13 @@ use obvhs::{BvhBuildParams, triangle::Triangle};
 
 mod huge;
 mod stream;
+mod treelet;
 mod wide;
 #[cfg(target_arch = "x86_64")]
 mod wide_avx;
 
 pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
+pub use treelet::{DeferredTally, Treelets};
 
 use crate::ray::{Hit, Ray};
 use huge::HugeSlice;
@@ -425,6 +427,37 @@ impl Descent {
         self.stack.clear();
         self.current = (root, 0);
     }
+}
+
+/// Rays that stress exactness (for the tests of every traversal): through vertices, through
+/// edge midpoints, random, some with finite t_max, in clusters of varied coherence.
+#[cfg(test)]
+pub(crate) fn hard_rays(scene: &crate::scene::Scene, n: u32, seed: u64) -> Vec<Ray> {
+    (0..n)
+        .filter_map(|i| {
+            let k = crate::rng::PathKey::new(seed, i, 0);
+            // Origins in small groups so that clusters are somewhat coherent.
+            let g = crate::rng::PathKey::new(seed, i / 16, 1);
+            let origin = Vec3::new(
+                g.uniform(0, 0) * 1.8 - 0.9,
+                g.uniform(0, 1) * 1.8 + 0.1,
+                g.uniform(0, 2) * 1.8 - 0.9,
+            ) + Vec3::new(k.uniform(0, 0), k.uniform(0, 1), k.uniform(0, 2)) * 0.01;
+            let tri = scene.positions[(k.uniform(0, 3) * scene.triangle_count() as f32) as usize];
+            let target = match i % 3 {
+                0 => tri[0],
+                1 => (tri[1] + tri[2]) * 0.5,
+                _ => Vec3::new(k.uniform(0, 4), k.uniform(0, 5), k.uniform(0, 6)) * 2.0 - Vec3::ONE,
+            };
+            let dir = (target - origin).normalize();
+            let t_max = if i % 7 == 0 {
+                (target - origin).length()
+            } else {
+                f32::INFINITY
+            };
+            dir.is_finite().then_some(Ray { origin, dir, t_max })
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -418,44 +418,9 @@ impl Bvh {
 
 #[cfg(test)]
 mod tests {
+    use super::super::hard_rays;
     use super::*;
     use crate::procedural::cornell_spheres;
-    use crate::rng::PathKey;
-
-    /// Rays that stress exactness: through vertices, through edge midpoints, random, some
-    /// with finite t_max, in clusters of varied coherence.
-    fn hard_rays(scene: &crate::scene::Scene, n: u32, seed: u64) -> Vec<Ray> {
-        (0..n)
-            .filter_map(|i| {
-                let k = PathKey::new(seed, i, 0);
-                // Origins in small groups so that clusters are somewhat coherent.
-                let g = PathKey::new(seed, i / 16, 1);
-                let origin = Vec3::new(
-                    g.uniform(0, 0) * 1.8 - 0.9,
-                    g.uniform(0, 1) * 1.8 + 0.1,
-                    g.uniform(0, 2) * 1.8 - 0.9,
-                ) + Vec3::new(k.uniform(0, 0), k.uniform(0, 1), k.uniform(0, 2))
-                    * 0.01;
-                let tri =
-                    scene.positions[(k.uniform(0, 3) * scene.triangle_count() as f32) as usize];
-                let target = match i % 3 {
-                    0 => tri[0],
-                    1 => (tri[1] + tri[2]) * 0.5,
-                    _ => {
-                        Vec3::new(k.uniform(0, 4), k.uniform(0, 5), k.uniform(0, 6)) * 2.0
-                            - Vec3::ONE
-                    }
-                };
-                let dir = (target - origin).normalize();
-                let t_max = if i % 7 == 0 {
-                    (target - origin).length()
-                } else {
-                    f32::INFINITY
-                };
-                dir.is_finite().then_some(Ray { origin, dir, t_max })
-            })
-            .collect()
-    }
 
     /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
     /// thresholds, one to eight descents at once and both filters: closest hits and

@@ -18,7 +18,7 @@ use clustrace_common::ray::{Ray, spawn_ray};
 use clustrace_common::rng::PathKey;
 use clustrace_common::sampling::{Frame, cosine_hemisphere};
 
-use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, StreamScratch};
+use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, StreamScratch, Treelets};
 use clustrace_common::ray::Hit;
 
 use crate::cluster::{self, ClusterParams};
@@ -66,6 +66,8 @@ pub struct LayoutResult {
     pub cluster_s: f64,
     /// The streams with each hand-off threshold of `--solo-sweep`, round by round.
     pub solo_sweep: Vec<SoloRun>,
+    /// Deferred traversal by treelets with each size of `--treelet-sweep`, round by round.
+    pub treelet_sweep: Vec<TreeletRun>,
     /// What no order of these rays could beat.
     pub bounds: Bounds,
 }
@@ -249,6 +251,100 @@ pub struct SoloRun {
     pub node_fetches_per_ray: f64,
 }
 
+/// One deferred run of `--treelet-sweep`.
+#[derive(Debug, Serialize)]
+pub struct TreeletRun {
+    pub round: usize,
+    /// The treelets' size limit, bytes.
+    pub limit_bytes: usize,
+    pub treelets: usize,
+    pub mrays_per_s: f64,
+    /// Against unsorted per-ray traversal [`INTERLEAVE`] at once of the same rays, traced
+    /// just before in the round.
+    pub against_interleaved: f64,
+    /// The clusters' streams of the same round, against the same.
+    pub streams_against_interleaved: f64,
+    /// (ray, treelet) entries per ray in the first pass, the second, and culled between.
+    pub first_pass_per_ray: f64,
+    pub second_pass_per_ray: f64,
+    pub culled_per_ray: f64,
+    pub node_tests_per_ray: f64,
+    /// Rays whose hit differs from per-ray traversal's (must be 0).
+    pub disagreements: usize,
+}
+
+/// Traces `rays` by treelets of each size limit of `limits` (KiB), three rounds, each
+/// starting with unsorted per-ray traversal [`INTERLEAVE`] at once and the clusters'
+/// streams, back to back.
+fn sweep_treelets(
+    prepared: &Prepared,
+    rays: &[Ray],
+    clustering: &cluster::Clustering,
+    expected: &[Hit],
+    limits: &[usize],
+) -> Vec<TreeletRun> {
+    let mut runs = Vec::new();
+    let n = rays.len().max(1) as f64;
+    let ids: Vec<u32> = (0..rays.len() as u32).collect();
+    let cuts: Vec<(usize, Treelets)> = limits
+        .iter()
+        .map(|&kib| (kib << 10, prepared.bvh.treelets(kib << 10)))
+        .collect();
+    let mut hits = vec![Hit::MISS; rays.len()];
+    let mut scratch = StreamScratch::default();
+    for round in 0..3 {
+        let start = Instant::now();
+        prepared.bvh.closest_interleaved(
+            rays,
+            &ids,
+            &mut hits,
+            &mut TraceCounters::default(),
+            INTERLEAVE,
+        );
+        let interleaved = mrays_per_s(rays.len(), start);
+        let start = Instant::now();
+        trace_streams(
+            prepared,
+            rays,
+            clustering,
+            &mut hits,
+            &mut TraceCounters::default(),
+            &mut scratch,
+        );
+        let streams = mrays_per_s(rays.len(), start);
+        for (limit, cut) in &cuts {
+            let mut c = TraceCounters::default();
+            let start = Instant::now();
+            let tally = prepared
+                .bvh
+                .closest_deferred(rays, cut, &mut hits, &mut c, INTERLEAVE);
+            let v = mrays_per_s(rays.len(), start);
+            let disagreements = hits.iter().zip(expected).filter(|(a, b)| a != b).count();
+            eprintln!(
+                "bench: treelet sweep round {round}: {} KiB, {} treelets: {v:.3} Mrays/s, {:.2}x per-ray {INTERLEAVE} at once (streams {:.2}x), {disagreements} disagreements",
+                limit >> 10,
+                cut.len(),
+                v / interleaved,
+                streams / interleaved
+            );
+            runs.push(TreeletRun {
+                round,
+                limit_bytes: *limit,
+                treelets: cut.len(),
+                mrays_per_s: v,
+                against_interleaved: v / interleaved,
+                streams_against_interleaved: streams / interleaved,
+                first_pass_per_ray: tally.first_pass as f64 / n,
+                second_pass_per_ray: tally.second_pass as f64 / n,
+                culled_per_ray: tally.culled as f64 / n,
+                node_tests_per_ray: c.node_tests as f64 / n,
+                disagreements,
+            });
+        }
+    }
+    runs
+}
+
 /// What to do besides the renders' comparisons, from the command line.
 pub struct Options {
     /// Depth-1 rays to trace.
@@ -259,6 +355,8 @@ pub struct Options {
     pub solo_sweep: Vec<usize>,
     /// Numbers of handed-over descents at once to sweep, with each hand-off threshold.
     pub interleave_sweep: Vec<usize>,
+    /// Treelet size limits (KiB) of deferred traversal to sweep.
+    pub treelet_sweep: Vec<usize>,
 }
 
 /// Traces `clustering`'s clusters of `rays` as streams with each threshold of `solos` and
@@ -502,6 +600,7 @@ pub fn compare(
         &options.solo_sweep,
         &options.interleave_sweep,
     );
+    let treelet_sweep = sweep_treelets(prepared, &rays, &clustering, &hits, &options.treelet_sweep);
     let n = rays.len().max(1) as f64;
     let bounds = bounds(prepared, &rays, &hits, &pixels, &clustering);
     Ok(LayoutResult {
@@ -516,6 +615,7 @@ pub fn compare(
         per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
         cluster_s,
         solo_sweep,
+        treelet_sweep,
         rays: rays.len(),
         ours_mrays_per_s: ours_wide,
         interleaved_per_ray_mrays_per_s: interleaved,

@@ -109,6 +109,11 @@ pub struct BenchArgs {
     /// handed-over rays descend at once (1: one after another).
     #[arg(long, value_delimiter = ',')]
     pub interleave_sweep: Vec<usize>,
+    /// Also trace the depth-1 rays by treelets of each of these sizes (KiB): deferred
+    /// traversal, in three rounds, each against per-ray traversal and the clusters' streams
+    /// of the same round.
+    #[arg(long, value_delimiter = ',')]
+    pub treelet_sweep: Vec<usize>,
     /// Instead: in process against a local farm of 1 and 2 worker processes (farm.json,
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
@@ -588,6 +593,32 @@ fn markdown(report: &BenchReport) -> String {
             }
         }
     }
+    if report
+        .scenes
+        .iter()
+        .any(|s| !s.layouts.treelet_sweep.is_empty())
+    {
+        md.push_str(&format!("\nDeferred traversal by treelets, the same depth-1 rays, one thread, against unsorted per-ray traversal {INTERLEAVE} at once of the same round (the clusters' streams of the round likewise); entries are (ray, treelet) pairs:\n\n| scene | round | treelet limit KiB | treelets | Mrays/s | against per-ray | streams against per-ray | first-pass entries/ray | second-pass entries/ray | culled/ray | node tests/ray | hits differing |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
+        for s in &report.scenes {
+            for r in &s.layouts.treelet_sweep {
+                md.push_str(&format!(
+                    "| {} | {} | {} | {} | {:.3} | {:.2}× | {:.2}× | {:.2} | {:.2} | {:.2} | {:.1} | {} |\n",
+                    s.scene,
+                    r.round,
+                    r.limit_bytes >> 10,
+                    r.treelets,
+                    r.mrays_per_s,
+                    r.against_interleaved,
+                    r.streams_against_interleaved,
+                    r.first_pass_per_ray,
+                    r.second_pass_per_ray,
+                    r.culled_per_ray,
+                    r.node_tests_per_ray,
+                    r.disagreements
+                ));
+            }
+        }
+    }
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
     }
@@ -728,6 +759,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     dump: args.dump_rays.clone(),
                     solo_sweep: args.solo_sweep.clone(),
                     interleave_sweep: args.interleave_sweep.clone(),
+                    treelet_sweep: args.treelet_sweep.clone(),
                 },
             )
         })?;
