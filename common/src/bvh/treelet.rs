@@ -2,12 +2,12 @@
 //! the benchmark against per-ray traversal; no render uses it.
 //!
 //! The tree is cut where a subtree's nodes and triangles first fit in `limit` bytes: those
-//! subtrees are the treelets. Each ray first traverses the part above the cut alone (those
-//! nodes are few and stay in cache), testing the leaves it meets there and recording each
-//! treelet it enters with its entry distance. Then the recorded (ray, treelet) entries are
-//! sorted by treelet and each treelet's rays descend it one after another (several at once,
-//! as per-ray traversal does), so that the treelet is fetched once from memory for all of
-//! them instead of once per ray. Deep in a large tree, where per-ray traversal's misses
+//! subtrees are the treelets. Each ray first traverses the part above the cut alone (with
+//! large treelets those nodes are few and stay in cache), testing the leaves it meets there
+//! and recording each treelet it enters with its entry distance. Then the recorded (ray,
+//! treelet) entries are sorted by treelet and each treelet's rays descend it one after
+//! another (several at once, as per-ray traversal does), so that the treelet is fetched once
+//! from memory for all of them instead of once per ray. Deep in a large tree, where per-ray traversal's misses
 //! are, that is the sharing a cluster of a few hundred rays cannot give: its rays seldom
 //! meet in the same deep subtree.
 //!
