@@ -7,9 +7,9 @@
 //! and recording each treelet it enters with its entry distance. Then the recorded (ray,
 //! treelet) entries are sorted by treelet and each treelet's rays descend it one after
 //! another (several at once, as per-ray traversal does), so that the treelet is fetched once
-//! from memory for all of them instead of once per ray. Deep in a large tree, where per-ray traversal's misses
-//! are, that is the sharing a cluster of a few hundred rays cannot give: its rays seldom
-//! meet in the same deep subtree.
+//! from memory for all of them instead of once per ray. Deep in a large tree, where per-ray
+//! traversal's misses are, that is the sharing a cluster of a few hundred rays cannot give:
+//! its rays seldom meet in the same deep subtree.
 //!
 //! What it loses is order: a ray no longer visits its treelets nearest first, so it may
 //! descend one that a hit found nearer would have culled. So the entries go in two passes:
