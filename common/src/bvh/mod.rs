@@ -330,21 +330,8 @@ impl Bvh {
     ) -> bool {
         let (child, count) = d.current;
         if count > 0 {
-            let first = child as usize;
-            for i in first..first + count as usize {
-                counters.tri_tests += 1;
-                let LeafTri {
-                    v: [p0, p1, p2],
-                    prim,
-                } = self.tris[i];
-                if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t) {
-                    if t < best.t || prim < best.prim {
-                        *best = Hit { t, prim, u, v };
-                        if stop(best, prim) {
-                            return false;
-                        }
-                    }
-                }
+            if self.leaf(pr, (child, count), counters, stop, best) {
+                return false;
             }
         } else {
             let node = &self.nodes[child as usize];
@@ -381,6 +368,37 @@ impl Bvh {
 }
 
 impl Bvh {
+    /// Tests `pr` against the leaf `(first triangle, count)`, improving `best` (ties to the
+    /// smallest primitive id); true as soon as `stop(best, prim)` ends the traversal after a
+    /// hit. Every traversal tests its leaves through this.
+    #[inline(always)]
+    fn leaf(
+        &self,
+        pr: &PreparedRay,
+        (first, count): (u32, u16),
+        counters: &mut TraceCounters,
+        stop: impl Fn(&Hit, u32) -> bool,
+        best: &mut Hit,
+    ) -> bool {
+        let first = first as usize;
+        for i in first..first + count as usize {
+            counters.tri_tests += 1;
+            let LeafTri {
+                v: [p0, p1, p2],
+                prim,
+            } = self.tris[i];
+            if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t)
+                && (t < best.t || prim < best.prim)
+            {
+                *best = Hit { t, prim, u, v };
+                if stop(best, prim) {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
     /// Asks for the subtree `(child, leaf count)` ahead of its visit: an inner node's two
     /// cache lines, or a leaf's triangles. Only a hint to the memory system (`prefetcht0` on
     /// x86_64): it changes no result, but a descent advanced among others (see

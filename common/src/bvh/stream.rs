@@ -38,9 +38,7 @@ use pulp::x86::V3;
 
 #[cfg(target_arch = "x86_64")]
 use super::wide_avx::{self, Node4x2};
-use super::{
-    Bvh, Descent, LeafTri, Node4, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide,
-};
+use super::{Bvh, Descent, Node4, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
 use crate::ray::{Hit, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -297,28 +295,19 @@ impl Bvh {
             let (start, len) = (start as usize, len as usize);
             s.arena.truncate(start + len);
             if count > 0 {
-                let first = child as usize;
                 for k in start..start + len {
                     let Some(i) = s.live(k) else {
                         continue;
                     };
                     let best = &mut s.best[i];
-                    for j in first..first + count as usize {
-                        counters.tri_tests += 1;
-                        let LeafTri {
-                            v: [p0, p1, p2],
-                            prim,
-                        } = self.tris[j];
-                        if let Some((t, u, v)) = s.prepared[i].sheared.intersect(p0, p1, p2, best.t)
-                        {
-                            if t < best.t || prim < best.prim {
-                                *best = Hit { t, prim, u, v };
-                                if any_hit {
-                                    best.t = FINISHED;
-                                    break;
-                                }
-                            }
-                        }
+                    if self.leaf(
+                        &s.prepared[i],
+                        (child, count),
+                        counters,
+                        |_, _| any_hit,
+                        best,
+                    ) {
+                        best.t = FINISHED;
                     }
                 }
                 continue;

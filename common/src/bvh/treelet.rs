@@ -130,19 +130,7 @@ impl Bvh {
                     continue;
                 }
                 if count > 0 {
-                    let first = child as usize;
-                    for j in first..first + count as usize {
-                        counters.tri_tests += 1;
-                        let LeafTri {
-                            v: [p0, p1, p2],
-                            prim,
-                        } = self.tris[j];
-                        if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, b.t)
-                            && (t < b.t || prim < b.prim)
-                        {
-                            *b = Hit { t, prim, u, v };
-                        }
-                    }
+                    self.leaf(&pr, (child, count), counters, |_, _| false, b);
                     continue;
                 }
                 if treelets.root_of[child as usize].is_some() {
