@@ -239,14 +239,14 @@ impl Bvh {
 
     /// Traces the rays `ids` `at_once` at a time, calling `done(k, best)` as the ray of
     /// `ids[k]` ends; `any_hit` ends a ray at its first hit.
-    fn interleaved(
+    fn interleaved<F: FnMut(usize, &Hit)>(
         &self,
         rays: &[Ray],
         ids: &[u32],
         counters: &mut TraceCounters,
         at_once: usize,
         any_hit: bool,
-        mut done: impl FnMut(usize, &Hit),
+        mut done: F,
     ) {
         counters.rays += ids.len() as u64;
         if self.nodes.is_empty() {
@@ -255,21 +255,39 @@ impl Bvh {
         }
         // Gathered first, as a stream gathers its rays (see `stream.rs`).
         let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
-        // Ray k begins in a slot: its descent restarts at the root, and it gets its prepared
-        // ray and its best hit so far. Slots are refilled in place, since a descent holds its
-        // whole stack.
-        let begin = |k: usize, d: &mut Descent| {
+        // Ray k's descent restarts at the root, with its prepared ray and no hit yet.
+        let begin = |_: &mut F, k: usize, d: &mut Descent| {
+            let r = rays.get(k)?;
             d.start(0);
-            let best = unfound(&rays[k]);
-            (PreparedRay::new(&rays[k]), best)
+            Some((PreparedRay::new(r), unfound(r)))
         };
-        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = (0..at_once.max(1).min(ids.len()))
-            .map(|k| {
-                let mut d = Descent::new();
-                let (pr, best) = begin(k, &mut d);
-                (k, pr, d, best)
-            })
-            .collect();
+        let finish = |done: &mut F, k: usize, best: &Hit| done(k, best);
+        self.in_turn(at_once, counters, any_hit, &mut done, begin, finish);
+    }
+
+    /// Runs descents 0, 1, 2, ..., `at_once` of them advanced in turn one node each, so that
+    /// their cache misses overlap. `begin(state, k, d)` starts the k-th in `d` and gives its
+    /// prepared ray and best hit so far, or `None` when there is no k-th;
+    /// `finish(state, k, best)` takes its best hit when it ends. Slots are refilled in place,
+    /// since a descent holds its whole stack.
+    #[inline(always)]
+    fn in_turn<S>(
+        &self,
+        at_once: usize,
+        counters: &mut TraceCounters,
+        any_hit: bool,
+        state: &mut S,
+        begin: impl Fn(&mut S, usize, &mut Descent) -> Option<(PreparedRay, Hit)>,
+        mut finish: impl FnMut(&mut S, usize, &Hit),
+    ) {
+        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
+        while slots.len() < at_once.max(1) {
+            let (k, mut d) = (slots.len(), Descent::new());
+            let Some((pr, best)) = begin(state, k, &mut d) else {
+                break;
+            };
+            slots.push((k, pr, d, best));
+        }
         let mut next = slots.len();
         let mut live = slots.len();
         let mut active = vec![true; slots.len()];
@@ -282,9 +300,9 @@ impl Bvh {
                 if self.step(pr, d, counters, |_, _| any_hit, best) {
                     continue;
                 }
-                done(*k, best);
-                if next < ids.len() {
-                    (*pr, *best) = begin(next, d);
+                finish(state, *k, best);
+                if let Some(started) = begin(state, next, d) {
+                    (*pr, *best) = started;
                     *k = next;
                     next += 1;
                 } else {

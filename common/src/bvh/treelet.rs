@@ -201,48 +201,21 @@ impl Bvh {
             *place += 1;
         }
         *entries = sorted;
-        // Slots: (prepared ray, descent, best, ray), refilled in place.
-        let mut slots: Vec<(PreparedRay, Descent, Hit, u32)> = Vec::new();
-        let mut pending = entries.iter();
-        let begin = |e: &(u32, u32, f32), d: &mut Descent, best: &[Hit]| {
-            d.start(e.1);
-            (PreparedRay::new(&rays[e.0 as usize]), best[e.0 as usize])
+        // Entry k's descent starts at its treelet's root with its ray's best hit so far, and
+        // what it finds is merged into that best hit with the full tie rule.
+        let begin = |best: &mut &mut [Hit], k: usize, d: &mut Descent| {
+            let &(ray, root, _) = entries.get(k)?;
+            d.start(root);
+            Some((PreparedRay::new(&rays[ray as usize]), best[ray as usize]))
         };
-        for e in pending.by_ref().take(at_once.max(1)) {
-            let mut d = Descent::new();
-            let (pr, b) = begin(e, &mut d, best);
-            slots.push((pr, d, b, e.0));
-        }
-        let mut live = slots.len();
-        let mut on = vec![true; slots.len()];
-        let merge = |best: &mut [Hit], ray: u32, found: &Hit| {
-            let b = &mut best[ray as usize];
+        let merge = |best: &mut &mut [Hit], k: usize, found: &Hit| {
+            let b = &mut best[entries[k].0 as usize];
             if found.t < b.t || (found.t == b.t && found.prim < b.prim) {
                 *b = *found;
             }
         };
-        while live > 0 {
-            for (slot, active) in slots.iter_mut().zip(on.iter_mut()) {
-                if !*active {
-                    continue;
-                }
-                let (pr, d, b, ray) = slot;
-                if self.step(pr, d, counters, |_, _| false, b) {
-                    continue;
-                }
-                merge(best, *ray, b);
-                match pending.next() {
-                    Some(e) => {
-                        (*pr, *b) = begin(e, d, best);
-                        *ray = e.0;
-                    }
-                    None => {
-                        *active = false;
-                        live -= 1;
-                    }
-                }
-            }
-        }
+        let mut best = best;
+        self.in_turn(at_once, counters, false, &mut best, begin, merge);
     }
 }
 
