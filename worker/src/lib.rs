@@ -1,7 +1,9 @@
 //! The clustrace worker: the tracing core (decode a task's packed rays, trace its clusters
 //! with the shared per-cluster routines of `clustrace_common::trace`, encode the results),
-//! the scene cache, and the gRPC client loop that pulls tasks from a coordinator.
+//! the scene cache, and the gRPC client loop that pulls tasks from a coordinator (the `client`
+//! feature, on by default).
 
+#[cfg(feature = "client")]
 pub mod client;
 pub mod scene_cache;
 
