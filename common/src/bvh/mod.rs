@@ -15,6 +15,7 @@ use glam::{Vec3, Vec3A};
 use obvhs::{BvhBuildParams, triangle::Triangle};
 
 mod huge;
+mod quantized;
 mod stream;
 mod treelet;
 mod wide;
