@@ -15,7 +15,6 @@ use glam::{Vec3, Vec3A};
 use obvhs::{BvhBuildParams, triangle::Triangle};
 
 mod huge;
-mod quantized;
 mod stream;
 mod treelet;
 mod wide;

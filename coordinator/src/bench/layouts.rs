@@ -519,40 +519,6 @@ pub fn compare(
         INTERLEAVE,
     );
     let interleaved = mrays_per_s(rays.len(), start);
-    if std::env::var_os("CLUSTRACE_QUANTIZED").is_some() {
-        let start = Instant::now();
-        let q = prepared.bvh.quantized();
-        eprintln!(
-            "bench: quantized {} nodes in {:.2} s",
-            q.len(),
-            start.elapsed().as_secs_f64()
-        );
-        let mut qhits = vec![Hit::MISS; rays.len()];
-        for round in 0..5 {
-            let mut c = TraceCounters::default();
-            let start = Instant::now();
-            prepared
-                .bvh
-                .closest_interleaved(&rays, &ids, &mut hits, &mut c, INTERLEAVE);
-            let plain = mrays_per_s(rays.len(), start);
-            let mut cq = TraceCounters::default();
-            let start = Instant::now();
-            prepared
-                .bvh
-                .closest_interleaved_quantized(&q, &rays, &ids, &mut qhits, &mut cq, INTERLEAVE);
-            let quant = mrays_per_s(rays.len(), start);
-            let differ = hits.iter().zip(&qhits).filter(|(a, b)| a != b).count();
-            let n = rays.len() as f64;
-            eprintln!(
-                "bench: quantized round {round} {name}: plain {plain:.3} quantized {quant:.3} Mrays/s ratio {:.3}; node tests/ray {:.1} vs {:.1}, tri tests/ray {:.2} vs {:.2}; {differ} hits differ",
-                quant / plain,
-                c.node_tests as f64 / n,
-                cq.node_tests as f64 / n,
-                c.tri_tests as f64 / n,
-                cq.tri_tests as f64 / n,
-            );
-        }
-    }
     if let Some(dir) = &options.dump {
         dump_rays(
             &dir.join(name),
