@@ -14,6 +14,8 @@ use std::time::Duration;
 use glam::{Vec3, Vec3A};
 use obvhs::{BvhBuildParams, triangle::Triangle};
 
+#[cfg(target_arch = "x86_64")]
+mod eight;
 mod huge;
 mod stream;
 mod treelet;
@@ -21,6 +23,8 @@ mod wide;
 #[cfg(target_arch = "x86_64")]
 mod wide_avx;
 
+#[cfg(target_arch = "x86_64")]
+pub use eight::EightWide;
 pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
 pub use treelet::{DeferredTally, Treelets};
 

@@ -122,11 +122,11 @@ pub(super) fn collapse(b2: &[Bvh2Node]) -> Vec<Node4> {
     out
 }
 
-/// The lanes set in `mask`, in ascending order of `key` (an insertion sort of at most four),
-/// and how many there are.
+/// The lanes set in `mask`, in ascending order of `key` (an insertion sort of at most `N`,
+/// four, or eight for the eight-wide experiment), and how many there are.
 #[inline(always)]
-pub(super) fn lanes_by(mut mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
-    let mut order = [0usize; 4];
+pub(super) fn lanes_by<const N: usize>(mut mask: u32, key: [f32; N]) -> ([usize; N], usize) {
+    let mut order = [0usize; N];
     let mut n = 0;
     while mask != 0 {
         let lane = mask.trailing_zeros() as usize;

@@ -1,6 +1,7 @@
 //! BVH layouts compared on the same rays: our four-wide BVH traversal (the one every backend uses),
 //! obvhs' own BVH2 traversal and obvhs' CWBVH (8-wide compressed nodes, SIMD node tests),
-//! each calling our watertight triangle test, one thread, the same depth-1 rays.
+//! each calling our watertight triangle test, one thread, the same depth-1 rays; and our tree
+//! made eight-wide (an experiment, `clustrace_common::bvh::EightWide`).
 
 use std::path::Path;
 use std::time::Instant;
@@ -70,6 +71,31 @@ pub struct LayoutResult {
     pub treelet_sweep: Vec<TreeletRun>,
     /// What no order of these rays could beat.
     pub bounds: Bounds,
+    /// Per-ray traversal over the eight-wide tree against the four-wide one, round by round
+    /// (empty where the CPU has no AVX2).
+    pub eight_wide: Vec<EightWideRound>,
+}
+
+/// One round of per-ray traversal over the four-wide tree and over the eight-wide one
+/// ([`clustrace_common::bvh::EightWide`]), the same rays back to back, one thread.
+#[derive(Debug, Default, Serialize)]
+pub struct EightWideRound {
+    /// M rays/s one ray at a time, four-wide and eight-wide.
+    pub four_one: f64,
+    pub eight_one: f64,
+    /// M rays/s [`INTERLEAVE`] rays at once, four-wide and eight-wide.
+    pub four_interleaved: f64,
+    pub eight_interleaved: f64,
+    /// Nodes visited and boxes tested per ray, four-wide and eight-wide.
+    pub four_node_visits_per_ray: f64,
+    pub eight_node_visits_per_ray: f64,
+    pub four_node_tests_per_ray: f64,
+    pub eight_node_tests_per_ray: f64,
+    /// Nodes of each tree.
+    pub four_nodes: usize,
+    pub eight_nodes: usize,
+    /// Rays whose eight-wide hit differs from per-ray traversal's (must be 0).
+    pub disagreements: usize,
 }
 
 /// Two bounds on what clustering could gain on the same rays, one thread, in rounds (the
@@ -345,6 +371,50 @@ fn sweep_treelets(
     runs
 }
 
+/// Traces `rays` per ray over the four-wide tree and over the eight-wide one, one ray at a
+/// time and [`INTERLEAVE`] at once, back to back, three rounds; `expected` holds per-ray
+/// traversal's hits. Empty where the CPU has no AVX2.
+fn eight_wide_rounds(prepared: &Prepared, rays: &[Ray], expected: &[Hit]) -> Vec<EightWideRound> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(e) = prepared.bvh.eight_wide() {
+        let bvh = &prepared.bvh;
+        let ids: Vec<u32> = (0..rays.len() as u32).collect();
+        let n = rays.len().max(1) as f64;
+        let mut hits = vec![Hit::MISS; rays.len()];
+        let mut rounds = Vec::new();
+        for _ in 0..3 {
+            let mut round = EightWideRound {
+                four_nodes: bvh.node_count(),
+                eight_nodes: e.len(),
+                ..EightWideRound::default()
+            };
+            for at_once in [1, INTERLEAVE] {
+                let (mut four, mut eight) = (TraceCounters::default(), TraceCounters::default());
+                let start = Instant::now();
+                bvh.closest_interleaved(rays, &ids, &mut hits, &mut four, at_once);
+                let four_rate = mrays_per_s(rays.len(), start);
+                let start = Instant::now();
+                bvh.closest_interleaved_eight(&e, rays, &ids, &mut hits, &mut eight, at_once);
+                let eight_rate = mrays_per_s(rays.len(), start);
+                round.disagreements += hits.iter().zip(expected).filter(|(a, b)| a != b).count();
+                if at_once == 1 {
+                    (round.four_one, round.eight_one) = (four_rate, eight_rate);
+                } else {
+                    (round.four_interleaved, round.eight_interleaved) = (four_rate, eight_rate);
+                }
+                round.four_node_visits_per_ray = four.node_fetches as f64 / n;
+                round.eight_node_visits_per_ray = eight.node_fetches as f64 / n;
+                round.four_node_tests_per_ray = four.node_tests as f64 / n;
+                round.eight_node_tests_per_ray = eight.node_tests as f64 / n;
+            }
+            rounds.push(round);
+        }
+        return rounds;
+    }
+    let _ = (prepared, rays, expected);
+    Vec::new()
+}
+
 /// What to do besides the renders' comparisons, from the command line.
 pub struct Options {
     /// Depth-1 rays to trace.
@@ -601,6 +671,7 @@ pub fn compare(
         &options.interleave_sweep,
     );
     let treelet_sweep = sweep_treelets(prepared, &rays, &clustering, &hits, &options.treelet_sweep);
+    let eight_wide = eight_wide_rounds(prepared, &rays, &hits);
     let n = rays.len().max(1) as f64;
     let bounds = bounds(prepared, &rays, &hits, &pixels, &clustering);
     Ok(LayoutResult {
@@ -616,6 +687,7 @@ pub fn compare(
         cluster_s,
         solo_sweep,
         treelet_sweep,
+        eight_wide,
         rays: rays.len(),
         ours_mrays_per_s: ours_wide,
         interleaved_per_ray_mrays_per_s: interleaved,

@@ -619,6 +619,34 @@ fn markdown(report: &BenchReport) -> String {
             }
         }
     }
+    if report
+        .scenes
+        .iter()
+        .any(|s| !s.layouts.eight_wide.is_empty())
+    {
+        md.push_str("\nEight-wide nodes (an experiment: per-ray traversal only, no render uses them), the same depth-1 rays, one thread, back to back with the four-wide tree in each round; the same leaves, boxes tested in the eight lanes of AVX2 with the four-wide test's operations:\n\n| scene | round | nodes, four / eight | one at a time, four Mrays/s | eight | eight / four | 8 at once, four Mrays/s | eight | eight / four | node visits/ray, four / eight | node tests/ray, four / eight | hits differing |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|---:|\n");
+        for s in &report.scenes {
+            for (k, r) in s.layouts.eight_wide.iter().enumerate() {
+                md.push_str(&format!(
+                    "| {} | {k} | {} / {} | {:.3} | {:.3} | {:.2}× | {:.3} | {:.3} | {:.2}× | {:.1} / {:.1} | {:.1} / {:.1} | {} |\n",
+                    s.scene,
+                    r.four_nodes,
+                    r.eight_nodes,
+                    r.four_one,
+                    r.eight_one,
+                    r.eight_one / r.four_one,
+                    r.four_interleaved,
+                    r.eight_interleaved,
+                    r.eight_interleaved / r.four_interleaved,
+                    r.four_node_visits_per_ray,
+                    r.eight_node_visits_per_ray,
+                    r.four_node_tests_per_ray,
+                    r.eight_node_tests_per_ray,
+                    r.disagreements
+                ));
+            }
+        }
+    }
     if report.scenes.iter().all(|s| s.modes.is_empty()) {
         return md;
     }
