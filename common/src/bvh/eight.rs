@@ -150,8 +150,9 @@ impl Bvh {
         simd.vectorize(|| self.interleave_eight(simd, nodes, &rays, out, counters, at_once));
     }
 
-    /// The slot loop of [`Bvh::in_turn`], over eight-wide steps (kept apart while this is
-    /// an experiment: `in_turn` is written for the four-wide step).
+    /// The slot loop of [`Bvh::in_turn`], over eight-wide steps. Kept apart: `in_turn` taking
+    /// the step as a closure traced 0.98-1.03 times the four-wide tree 8 at once here,
+    /// against 1.03-1.20 times for this copy, in two alternating runs (BENCHMARKS.md).
     #[inline(always)]
     fn interleave_eight(
         &self,
