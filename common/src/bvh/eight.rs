@@ -6,12 +6,16 @@
 //! leaves and about half the nodes, and a ray visits about a third fewer. A node is tested
 //! in the eight lanes of AVX2 with exactly the operations of the four-wide test
 //! ([`PreparedRay::enter4`]) lane by lane, so each box gets the same conservative answer and
-//! the closest hit is exactly the per-ray one (the module documentation of [`super`]). Only
-//! per-ray traversal is written, one ray or several at once; the streams are not.
+//! the closest hit is exactly the per-ray one (the module documentation of [`super`]).
+//! Per-ray traversal (one ray or several at once) and the streams (`stream.rs`, whose
+//! traversal is generic over the tree) are written for it; occlusion only as streams.
 
-use pulp::x86::V3;
 use std::arch::x86_64::{__m256, _CMP_GT_OQ, _CMP_LE_OQ, _CMP_LT_OQ};
 
+use glam::Vec3;
+use pulp::x86::V3;
+
+use super::stream::{self, Nears, StreamScratch, StreamTree};
 use super::wide::{self, Node4, PreparedRay, WIDEN};
 use super::{Bvh, Descent, TraceCounters, reported, unfound};
 use crate::ray::{Hit, Ray};
@@ -130,6 +134,15 @@ impl Bvh {
         Some(EightWide { nodes, simd })
     }
 
+    /// The eight-wide tree `e` of this BVH, with the leaves it shares.
+    fn eight<'a>(&'a self, e: &'a EightWide) -> Eight<'a> {
+        Eight {
+            bvh: self,
+            nodes: &e.nodes,
+            simd: e.simd,
+        }
+    }
+
     /// As [`Bvh::closest_interleaved`], over the eight-wide tree `e` of this BVH.
     pub fn closest_interleaved_eight(
         &self,
@@ -146,18 +159,104 @@ impl Bvh {
             return;
         }
         let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
-        let (simd, nodes) = (e.simd, &e.nodes[..]);
-        simd.vectorize(|| self.interleave_eight(simd, nodes, &rays, out, counters, at_once));
+        let tree = self.eight(e);
+        tree.simd
+            .vectorize(|| tree.interleave(&rays, out, counters, at_once));
     }
 
+    /// As [`Bvh::closest_stream`], over the eight-wide tree `e` of this BVH.
+    pub fn closest_stream_eight(
+        &self,
+        e: &EightWide,
+        rays: &[Ray],
+        ids: &[u32],
+        out: &mut [Hit],
+        counters: &mut TraceCounters,
+        scratch: &mut StreamScratch,
+    ) {
+        self.stream_eight(e, rays, ids, counters, scratch, false);
+        for (o, b) in out.iter_mut().zip(scratch.best()) {
+            *o = reported(b);
+        }
+    }
+
+    /// As [`Bvh::occluded_stream`], over the eight-wide tree `e` of this BVH.
+    pub fn occluded_stream_eight(
+        &self,
+        e: &EightWide,
+        rays: &[Ray],
+        ids: &[u32],
+        out: &mut [bool],
+        counters: &mut TraceCounters,
+        scratch: &mut StreamScratch,
+    ) {
+        self.stream_eight(e, rays, ids, counters, scratch, true);
+        for (o, b) in out.iter_mut().zip(scratch.best()) {
+            *o = b.is_hit();
+        }
+    }
+
+    /// [`stream::stream`] over the eight-wide tree, compiled for AVX2.
+    fn stream_eight(
+        &self,
+        e: &EightWide,
+        rays: &[Ray],
+        ids: &[u32],
+        counters: &mut TraceCounters,
+        scratch: &mut StreamScratch,
+        any_hit: bool,
+    ) {
+        let tree = self.eight(e);
+        tree.simd.vectorize(EightStream {
+            tree,
+            rays,
+            ids,
+            counters,
+            scratch,
+            any_hit,
+        });
+    }
+}
+
+/// An eight-wide stream to trace, as the function pulp's `vectorize` compiles for AVX2. A
+/// closure would not do: its body is a function of its own, which the compiler may leave
+/// uninlined and then compile without AVX2, making every intrinsic in it a call (the
+/// streams traced a seventh as fast). `call` is always inlined.
+struct EightStream<'a> {
+    tree: Eight<'a>,
+    rays: &'a [Ray],
+    ids: &'a [u32],
+    counters: &'a mut TraceCounters,
+    scratch: &'a mut StreamScratch,
+    any_hit: bool,
+}
+
+impl pulp::NullaryFnOnce for EightStream<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn call(self) {
+        let s = self;
+        stream::stream(&s.tree, s.rays, s.ids, s.counters, s.scratch, s.any_hit);
+    }
+}
+
+/// The eight-wide tree as traversal sees it: its nodes, the BVH whose leaves (triangles) it
+/// shares, and the AVX2 token its test runs with.
+#[derive(Clone, Copy)]
+struct Eight<'a> {
+    bvh: &'a Bvh,
+    nodes: &'a [Node8],
+    simd: V3,
+}
+
+impl Eight<'_> {
     /// The slot loop of [`Bvh::in_turn`], over eight-wide steps. Kept apart: `in_turn` taking
     /// the step as a closure traced 0.98-1.03 times the four-wide tree 8 at once here,
     /// against 1.03-1.20 times for this copy, in two alternating runs (BENCHMARKS.md).
     #[inline(always)]
-    fn interleave_eight(
+    fn interleave(
         &self,
-        simd: V3,
-        e: &[Node8],
         rays: &[Ray],
         out: &mut [Hit],
         counters: &mut TraceCounters,
@@ -179,7 +278,7 @@ impl Bvh {
                     continue;
                 }
                 let (k, pr, d, best) = slot;
-                if self.step_eight(simd, e, pr, d, counters, best) {
+                if self.step(pr, d, counters, |_, _| false, best) {
                     continue;
                 }
                 out[*k] = reported(best);
@@ -198,12 +297,12 @@ impl Bvh {
 
     /// [`Bvh::prefetch`] for the eight-wide tree: an inner node's four cache lines.
     #[inline(always)]
-    fn prefetch_eight(&self, e: &[Node8], (child, count): (u32, u16)) {
+    fn prefetch(&self, (child, count): (u32, u16)) {
         use mem_prefetch::prefetch_read_data;
         if count > 0 {
-            self.prefetch((child, count));
+            self.bvh.prefetch((child, count));
         } else {
-            let n = &e[child as usize];
+            let n = &self.nodes[child as usize];
             prefetch_read_data::<_, 3>(&n.min[0]);
             prefetch_read_data::<_, 3>(&n.min[2]);
             prefetch_read_data::<_, 3>(&n.max[1]);
@@ -213,7 +312,7 @@ impl Bvh {
 
     /// The four-wide test's operations, lane by lane, in eight lanes.
     #[inline(always)]
-    fn enter8(simd: V3, pr: &PreparedRay, n: &Node8, t_max: f32) -> (u32, [f32; 8]) {
+    fn enter(simd: V3, pr: &PreparedRay, n: &Node8, t_max: f32) -> (u32, [f32; 8]) {
         let avx = simd.avx;
         let load = |v: &[f32; 8]| -> __m256 { bytemuck::cast(*v) };
         let widen = avx._mm256_set1_ps(WIDEN);
@@ -247,23 +346,24 @@ impl Bvh {
 
     /// [`Bvh::step`] over the eight-wide tree.
     #[inline(always)]
-    fn step_eight(
+    fn step(
         &self,
-        simd: V3,
-        e: &[Node8],
         pr: &PreparedRay,
         d: &mut Descent,
         counters: &mut TraceCounters,
+        stop: impl Fn(&Hit, u32) -> bool,
         best: &mut Hit,
     ) -> bool {
         let (child, count) = d.current;
         if count > 0 {
-            self.leaf(pr, (child, count), counters, |_, _| false, best);
+            if self.bvh.leaf(pr, (child, count), counters, stop, best) {
+                return false;
+            }
         } else {
-            let node = &e[child as usize];
+            let node = &self.nodes[child as usize];
             counters.node_fetches += 1;
             counters.node_tests += u64::from(node.valid.count_ones());
-            let (mask, nears) = Self::enter8(simd, pr, node, best.t);
+            let (mask, nears) = Self::enter(self.simd, pr, node, best.t);
             if mask != 0 {
                 let (order, n) = wide::lanes_by(mask, nears);
                 for &lane in order[1..n].iter().rev() {
@@ -271,7 +371,7 @@ impl Bvh {
                         .push((node.child[lane], node.count[lane], nears[lane]));
                 }
                 d.current = (node.child[order[0]], node.count[order[0]]);
-                self.prefetch_eight(e, d.current);
+                self.prefetch(d.current);
                 return true;
             }
         }
@@ -279,7 +379,7 @@ impl Bvh {
             match d.stack.pop() {
                 Some((next, count, near)) if near <= best.t * WIDEN => {
                     d.current = (next, count);
-                    self.prefetch_eight(e, d.current);
+                    self.prefetch(d.current);
                     return true;
                 }
                 Some(_) => {}
@@ -289,9 +389,78 @@ impl Bvh {
     }
 }
 
+impl StreamTree<8> for Eight<'_> {
+    type Node = Node8;
+
+    fn bvh(&self) -> &Bvh {
+        self.bvh
+    }
+
+    fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    #[inline(always)]
+    fn node(&self, index: u32) -> &Node8 {
+        &self.nodes[index as usize]
+    }
+
+    #[inline(always)]
+    fn lanes(node: &Node8) -> (&[u32; 8], &[u16; 8]) {
+        (&node.child, &node.count)
+    }
+
+    #[inline(always)]
+    fn centre_dot(n: &Node8, d: Vec3) -> [f32; 8] {
+        std::array::from_fn(|l| {
+            (n.min[0][l] + n.max[0][l]) * d.x
+                + (n.min[1][l] + n.max[1][l]) * d.y
+                + (n.min[2][l] + n.max[2][l]) * d.z
+        })
+    }
+
+    #[inline(always)]
+    fn valid(node: &Node8) -> u32 {
+        node.valid
+    }
+
+    /// One ray per instruction, its eight lanes the node's eight boxes.
+    #[inline(always)]
+    fn enter(&self, pr: &PreparedRay, node: &Node8, t_max: f32) -> (u32, [f32; 8]) {
+        Self::enter(self.simd, pr, node, t_max)
+    }
+
+    #[inline(always)]
+    fn nears(nears: &Nears) -> &[[f32; 8]] {
+        &nears.eight
+    }
+
+    #[inline(always)]
+    fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; 8]> {
+        &mut nears.eight
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, subtree: (u32, u16)) {
+        Eight::prefetch(self, subtree);
+    }
+
+    #[inline(always)]
+    fn step(
+        &self,
+        pr: &PreparedRay,
+        d: &mut Descent,
+        counters: &mut TraceCounters,
+        any_hit: bool,
+        best: &mut Hit,
+    ) -> bool {
+        Eight::step(self, pr, d, counters, |_, _| any_hit, best)
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::super::{INTERLEAVE, hard_rays};
+    use super::super::{INTERLEAVE, SOLO_BELOW, hard_rays};
     use super::*;
     use crate::procedural::cornell_spheres;
 
@@ -321,5 +490,59 @@ mod tests {
             assert!(c.node_fetches < per_ray.node_fetches, "fewer node visits");
             per_ray = TraceCounters::default();
         }
+    }
+
+    /// Four hundred thousand rays (every 29th along an axis, so the test's exact branch for
+    /// parallel axes runs too), in clusters of 1 to 292, with four hand-off thresholds and
+    /// one to eight descents at once: closest hits and occlusion of eight-wide streams equal
+    /// per-ray traversal's of the four-wide tree.
+    #[test]
+    fn eight_wide_streams_give_exactly_the_per_ray_hits() {
+        let scene = cornell_spheres(5000).to_scene();
+        let bvh = Bvh::build(&scene.positions);
+        let Some(e) = bvh.eight_wide() else {
+            eprintln!("skipped: this CPU has no AVX2");
+            return;
+        };
+        let mut scratch = StreamScratch::default();
+        let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
+        let mut axis_rays = 0;
+        for seed in 0..4u64 {
+            scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX][seed as usize];
+            scratch.interleave = [1, INTERLEAVE, 1, 3][seed as usize];
+            let mut rays = hard_rays(&scene, 100_000, seed);
+            for r in rays.iter_mut().step_by(29) {
+                let axis = r.dir.abs().max_position();
+                let mut along = Vec3::ZERO;
+                along[axis] = r.dir[axis].signum();
+                r.dir = along;
+                axis_rays += 1;
+            }
+            let ids: Vec<u32> = (0..rays.len() as u32).collect();
+            for (c, chunk) in ids.chunks(1 + 97 * seed as usize).enumerate() {
+                let mut hits = vec![Hit::MISS; chunk.len()];
+                bvh.closest_stream_eight(&e, &rays, chunk, &mut hits, &mut streamed, &mut scratch);
+                let mut blocked = vec![false; chunk.len()];
+                bvh.occluded_stream_eight(
+                    &e,
+                    &rays,
+                    chunk,
+                    &mut blocked,
+                    &mut streamed,
+                    &mut scratch,
+                );
+                for (k, &id) in chunk.iter().enumerate() {
+                    let r = &rays[id as usize];
+                    let at = format!("seed {seed} cluster {c} ray {id}");
+                    assert_eq!(hits[k], bvh.closest(r, &mut per_ray), "{at}");
+                    assert_eq!(blocked[k], bvh.occluded(r, &mut per_ray), "{at}");
+                }
+            }
+        }
+        assert!(axis_rays > 10_000);
+        assert!(
+            streamed.node_fetches < streamed.node_tests,
+            "streams share node fetches"
+        );
     }
 }

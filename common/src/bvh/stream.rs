@@ -51,8 +51,8 @@ pub struct StreamScratch {
     arena: Vec<(u32, f32)>,
     /// The entered-lane mask of each ray of the list being filtered.
     masks: Vec<u8>,
-    /// The four entry distances of each ray of the list being filtered.
-    nears: Vec<[f32; 4]>,
+    /// The entry distances of each ray of the list being filtered, one per lane.
+    nears: Nears,
     /// (child, leaf count, list start, list length)
     stack: Vec<(u32, u16, u32, u32)>,
     /// The per-ray descents of rays that left the stream, advanced in turn.
@@ -74,6 +74,147 @@ pub struct StreamScratch {
     /// The eight-lane token, when this CPU has AVX2.
     #[cfg(target_arch = "x86_64")]
     simd: Option<V3>,
+}
+
+/// The ray of arena entry `k` if it may still hit something in the entry's subtree: it
+/// enters the subtree no farther than its best hit (with the node test's margin, as per-ray
+/// traversal culls what it pops), which also rules out finished rays.
+#[inline(always)]
+fn live(arena: &[(u32, f32)], best: &[Hit], k: usize) -> Option<usize> {
+    let (ray, near) = arena[k];
+    let i = ray as usize;
+    (near <= best[i].t * WIDEN).then_some(i)
+}
+
+/// The entry distances of the rays of the list being filtered: four per ray for the
+/// four-wide tree, eight for the eight-wide one (`eight.rs`).
+#[derive(Default)]
+pub(super) struct Nears {
+    pub(super) four: Vec<[f32; 4]>,
+    #[cfg(target_arch = "x86_64")]
+    pub(super) eight: Vec<[f32; 8]>,
+}
+
+/// What a stream needs of the tree it descends, whose nodes have `N` lanes: the four-wide
+/// tree of a [`Bvh`], or its eight-wide copy (`eight.rs`). Both share the BVH's leaves.
+pub(super) trait StreamTree<const N: usize>: Sized {
+    type Node;
+    /// The BVH whose leaves the tree's leaf lanes name.
+    fn bvh(&self) -> &Bvh;
+    fn is_empty(&self) -> bool;
+    /// Inner node `index` (the root is 0).
+    fn node(&self, index: u32) -> &Self::Node;
+    /// A node's children and leaf counts, by lane.
+    fn lanes(node: &Self::Node) -> (&[u32; N], &[u16; N]);
+    /// Lane by lane, the dot product of each child box's centre (times two) with `d`.
+    fn centre_dot(node: &Self::Node, d: Vec3) -> [f32; N];
+    /// Bit `i` set when lane `i` of `node` holds a child.
+    fn valid(node: &Self::Node) -> u32;
+    /// The node test: which of `node`'s children `pr` enters within `[0, t_max]` (bit per
+    /// lane), and each lane's entry distance.
+    fn enter(&self, pr: &PreparedRay, node: &Self::Node, t_max: f32) -> (u32, [f32; N]);
+    /// [`StreamScratch::filter`] for this tree's nodes; by default
+    /// [`StreamScratch::filter_each`].
+    #[inline(always)]
+    fn filter(
+        &self,
+        s: &mut StreamScratch,
+        node: &Self::Node,
+        list: Range<usize>,
+        counters: &mut TraceCounters,
+    ) -> u32 {
+        s.filter_each(self, node, list, counters)
+    }
+    /// The entry distances the last filter wrote, and their buffer.
+    fn nears(nears: &Nears) -> &[[f32; N]];
+    fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; N]>;
+    /// [`Bvh::prefetch`] for this tree.
+    fn prefetch(&self, subtree: (u32, u16));
+    /// [`Bvh::step`] for this tree; `any_hit` ends the descent at its first hit.
+    fn step(
+        &self,
+        pr: &PreparedRay,
+        d: &mut Descent,
+        counters: &mut TraceCounters,
+        any_hit: bool,
+        best: &mut Hit,
+    ) -> bool;
+}
+
+impl StreamTree<4> for Bvh {
+    type Node = Node4;
+
+    fn bvh(&self) -> &Bvh {
+        self
+    }
+
+    fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    #[inline(always)]
+    fn node(&self, index: u32) -> &Node4 {
+        &self.nodes[index as usize]
+    }
+
+    #[inline(always)]
+    fn lanes(node: &Node4) -> (&[u32; 4], &[u16; 4]) {
+        (&node.child, &node.count)
+    }
+
+    #[inline(always)]
+    fn centre_dot(node: &Node4, d: Vec3) -> [f32; 4] {
+        node.centre_dot(d).to_array()
+    }
+
+    #[inline(always)]
+    fn filter(
+        &self,
+        s: &mut StreamScratch,
+        node: &Node4,
+        list: Range<usize>,
+        counters: &mut TraceCounters,
+    ) -> u32 {
+        s.filter(self, node, list, counters)
+    }
+
+    #[inline(always)]
+    fn valid(node: &Node4) -> u32 {
+        node.valid
+    }
+
+    #[inline(always)]
+    fn enter(&self, pr: &PreparedRay, node: &Node4, t_max: f32) -> (u32, [f32; 4]) {
+        let (mask, near) = pr.enter4(node, t_max);
+        (mask, near.to_array())
+    }
+
+    #[inline(always)]
+    fn nears(nears: &Nears) -> &[[f32; 4]] {
+        &nears.four
+    }
+
+    #[inline(always)]
+    fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; 4]> {
+        &mut nears.four
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, subtree: (u32, u16)) {
+        Bvh::prefetch(self, subtree);
+    }
+
+    #[inline(always)]
+    fn step(
+        &self,
+        pr: &PreparedRay,
+        d: &mut Descent,
+        counters: &mut TraceCounters,
+        any_hit: bool,
+        best: &mut Hit,
+    ) -> bool {
+        Bvh::step(self, pr, d, counters, |_, _| any_hit, best)
+    }
 }
 
 /// Node tests of stream traversal by where they are made. The rest of a stream's node tests
@@ -111,33 +252,64 @@ pub const INTERLEAVE: usize = 8;
 const FINISHED: f32 = f32::NEG_INFINITY;
 
 impl StreamScratch {
-    /// The ray of arena entry `k` if it may still hit something in the entry's subtree: it
-    /// enters the subtree no farther than its best hit (with the node test's margin, as
-    /// per-ray traversal culls what it pops), which also rules out finished rays.
+    /// The best hits of the last stream traced, in cluster order.
+    pub(super) fn best(&self) -> &[Hit] {
+        &self.best
+    }
+
+    /// [`live`] over this scratch's arena and best hits.
     #[inline(always)]
     fn live(&self, k: usize) -> Option<usize> {
-        let (ray, near) = self.arena[k];
-        let i = ray as usize;
-        (near <= self.best[i].t * WIDEN).then_some(i)
+        live(&self.arena, &self.best, k)
     }
 
     /// Filters the rays of arena entries `list` through `node`'s four child boxes: sets
     /// each entry's entered-lane mask and entry distances (`masks`, `nears`, by position in
     /// the list; zero for a ray no longer live) and returns the lanes entered by any.
-    fn filter(&mut self, node: &Node4, list: Range<usize>, counters: &mut TraceCounters) -> u32 {
-        self.masks.clear();
-        self.masks.resize(list.len(), 0);
-        self.nears.clear();
-        self.nears.resize(list.len(), [0.0; 4]);
+    fn filter(
+        &mut self,
+        bvh: &Bvh,
+        node: &Node4,
+        list: Range<usize>,
+        counters: &mut TraceCounters,
+    ) -> u32 {
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = self.simd.filter(|_| self.pair_filter) {
+            self.masks.clear();
+            self.masks.resize(list.len(), 0);
+            self.nears.four.clear();
+            self.nears.four.resize(list.len(), [0.0; 4]);
             return simd.vectorize(|| self.filter_pairs(simd, node, list, counters));
         }
+        self.filter_each(bvh, node, list, counters)
+    }
+
+    /// Filters the rays of arena entries `list` through `tree`'s `node` one at a time, by
+    /// the tree's node test: sets each entry's entered-lane mask and entry distances (by
+    /// position in the list; zero for a ray no longer live) and returns the lanes entered by
+    /// any.
+    #[inline(always)]
+    pub(super) fn filter_each<const N: usize, T: StreamTree<N>>(
+        &mut self,
+        tree: &T,
+        node: &T::Node,
+        list: Range<usize>,
+        counters: &mut TraceCounters,
+    ) -> u32 {
+        let tests = u64::from(T::valid(node).count_ones());
+        self.masks.clear();
+        self.masks.resize(list.len(), 0);
+        let nears = T::nears_mut(&mut self.nears);
+        nears.clear();
+        nears.resize(list.len(), [0.0; N]);
         let mut entered = 0;
         for (j, k) in list.enumerate() {
-            if let Some(i) = self.live(k) {
-                counters.node_tests += u64::from(node.valid.count_ones());
-                entered |= self.enter(j, i, node);
+            if let Some(i) = live(&self.arena, &self.best, k) {
+                counters.node_tests += tests;
+                let (mask, near) = tree.enter(&self.prepared[i], node, self.best[i].t);
+                self.masks[j] = mask as u8;
+                nears[j] = near;
+                entered |= mask;
             }
         }
         entered
@@ -154,7 +326,7 @@ impl StreamScratch {
     #[inline(always)]
     fn write(&mut self, j: usize, mask: u32, near: [f32; 4]) -> u32 {
         self.masks[j] = mask as u8;
-        self.nears[j] = near;
+        self.nears.four[j] = near;
         mask
     }
 
@@ -208,7 +380,7 @@ impl Default for StreamScratch {
             best: Vec::new(),
             arena: Vec::new(),
             masks: Vec::new(),
-            nears: Vec::new(),
+            nears: Nears::default(),
             stack: Vec::new(),
             descents: Vec::new(),
             slot_rays: Vec::new(),
@@ -233,7 +405,7 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        self.stream(rays, ids, counters, scratch, false);
+        stream(self, rays, ids, counters, scratch, false);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
             *o = reported(b);
         }
@@ -249,158 +421,163 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        self.stream(rays, ids, counters, scratch, true);
+        stream(self, rays, ids, counters, scratch, true);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
             *o = b.is_hit();
         }
     }
+}
 
-    fn stream(
-        &self,
-        rays: &[Ray],
-        ids: &[u32],
-        counters: &mut TraceCounters,
-        s: &mut StreamScratch,
-        any_hit: bool,
-    ) {
-        let n = ids.len();
-        counters.rays += n as u64;
-        s.prepared.clear();
-        s.best.clear();
-        s.arena.clear();
-        s.stack.clear();
-        let mut mean = Vec3::ZERO;
-        // The cluster's rays are gathered first, in a loop of nothing but loads: gathered by
-        // id from a large array, each is likely a cache miss, and only a short loop keeps
-        // many of those misses in flight at once.
-        s.gathered.clear();
-        s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
-        for r in &s.gathered {
-            s.prepared.push(PreparedRay::new(r));
-            s.best.push(unfound(r));
-            mean += r.dir;
-        }
-        if self.nodes.is_empty() || n == 0 {
-            return;
-        }
-        let solo = s.solo_below;
-        let slots = s.interleave.max(1);
-        s.slot_rays.clear();
-        s.slot_rays.resize(slots, None);
-        s.descents
-            .resize_with(slots.max(s.descents.len()), Descent::new);
-        s.arena.extend((0..n as u32).map(|i| (i, 0.0)));
-        s.stack.push((0, 0, 0, n as u32));
-        while let Some((child, count, start, len)) = s.stack.pop() {
-            let (start, len) = (start as usize, len as usize);
-            s.arena.truncate(start + len);
-            if count > 0 {
-                for k in start..start + len {
-                    let Some(i) = s.live(k) else {
-                        continue;
-                    };
-                    let best = &mut s.best[i];
-                    if self.leaf(
-                        &s.prepared[i],
-                        (child, count),
-                        counters,
-                        |_, _| any_hit,
-                        best,
-                    ) {
-                        best.t = FINISHED;
-                    }
-                }
-                continue;
-            }
-            if len < solo {
-                for k in start..start + len {
-                    let Some(i) = s.live(k) else {
-                        continue;
-                    };
-                    let slot = match s.slot_rays.iter().position(Option::is_none) {
-                        Some(free) => free,
-                        None => self.advance(s, counters, any_hit, true),
-                    };
-                    s.descents[slot].start(child);
-                    s.slot_rays[slot] = Some(i as u32);
-                    if slots == 1 {
-                        self.advance(s, counters, any_hit, false);
-                    }
-                }
-                continue;
-            }
-            let node = &self.nodes[child as usize];
-            counters.node_fetches += 1;
-            let tests_before = counters.node_tests;
-            let entered = s.filter(node, start..start + len, counters);
-            let tests = counters.node_tests - tests_before;
-            s.tally.filter_node_tests += tests;
-            if entered.count_ones() <= 1 {
-                s.tally.unsplit_node_tests += tests;
-            }
-            // Children's lists are appended farthest first along the cluster's mean
-            // direction, so the nearest is on top of the stack and at the arena's end.
-            let (lanes, m) = wide::lanes_by(entered, (-node.centre_dot(mean)).to_array());
-            // Each child's list is written without a branch per ray: every ray is written at
-            // the list's end, which moves on only for a ray that entered the child (which
-            // ray enters is close to a coin toss, so a branch would often be mispredicted).
-            let end = start + len;
-            s.arena.resize(end + m * len + 1, (0, 0.0));
-            let (parent, lists) = s.arena.split_at_mut(end);
-            let parent = &parent[start..];
-            let mut pos = 0;
-            for &lane in &lanes[..m] {
-                let list_start = pos;
-                for ((&(ray, _), mask), near) in parent.iter().zip(&s.masks).zip(&s.nears) {
-                    lists[pos] = (ray, near[lane]);
-                    pos += usize::from(mask >> lane & 1);
-                }
-                self.prefetch((node.child[lane], node.count[lane]));
-                s.stack.push((
-                    node.child[lane],
-                    node.count[lane],
-                    (end + list_start) as u32,
-                    (pos - list_start) as u32,
-                ));
-            }
-            s.arena.truncate(end + pos);
-        }
-        self.advance(s, counters, any_hit, false);
+/// Traces the rays `ids` of `rays` as one stream down `tree`, leaving each ray's best hit in
+/// `s.best`; `any_hit` ends a ray at its first hit.
+#[inline(always)]
+pub(super) fn stream<const N: usize, T: StreamTree<N>>(
+    tree: &T,
+    rays: &[Ray],
+    ids: &[u32],
+    counters: &mut TraceCounters,
+    s: &mut StreamScratch,
+    any_hit: bool,
+) {
+    let n = ids.len();
+    counters.rays += n as u64;
+    s.prepared.clear();
+    s.best.clear();
+    s.arena.clear();
+    s.stack.clear();
+    let mut mean = Vec3::ZERO;
+    // The cluster's rays are gathered first, in a loop of nothing but loads: gathered by
+    // id from a large array, each is likely a cache miss, and only a short loop keeps
+    // many of those misses in flight at once.
+    s.gathered.clear();
+    s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
+    for r in &s.gathered {
+        s.prepared.push(PreparedRay::new(r));
+        s.best.push(unfound(r));
+        mean += r.dir;
     }
-
-    /// Advances the handed-over descents in turn, one node or leaf each, until one ends
-    /// (`until_one`; its slot is returned) or until all have. A ray may be in a descent while
-    /// the stream, or another of its descents, tests it elsewhere: each reads and improves the
-    /// same best hit, and the exact tests make the closest hit independent of that order.
-    fn advance(
-        &self,
-        s: &mut StreamScratch,
-        counters: &mut TraceCounters,
-        any_hit: bool,
-        until_one: bool,
-    ) -> usize {
-        loop {
-            let (mut freed, mut busy) = (None, false);
-            for (slot, (ray, d)) in s.slot_rays.iter_mut().zip(&mut s.descents).enumerate() {
-                let Some(i) = *ray else {
+    if tree.is_empty() || n == 0 {
+        return;
+    }
+    let solo = s.solo_below;
+    let slots = s.interleave.max(1);
+    s.slot_rays.clear();
+    s.slot_rays.resize(slots, None);
+    s.descents
+        .resize_with(slots.max(s.descents.len()), Descent::new);
+    s.arena.extend((0..n as u32).map(|i| (i, 0.0)));
+    s.stack.push((0, 0, 0, n as u32));
+    while let Some((child, count, start, len)) = s.stack.pop() {
+        let (start, len) = (start as usize, len as usize);
+        s.arena.truncate(start + len);
+        if count > 0 {
+            for k in start..start + len {
+                let Some(i) = s.live(k) else {
                     continue;
                 };
-                let (i, best) = (i as usize, &mut s.best[i as usize]);
-                if self.step(&s.prepared[i], d, counters, |_, _| any_hit, best) {
-                    busy = true;
-                    continue;
-                }
-                if any_hit && best.is_hit() {
+                let best = &mut s.best[i];
+                if tree.bvh().leaf(
+                    &s.prepared[i],
+                    (child, count),
+                    counters,
+                    |_, _| any_hit,
+                    best,
+                ) {
                     best.t = FINISHED;
                 }
-                *ray = None;
-                freed = Some(slot);
             }
-            match freed {
-                Some(slot) if until_one => return slot,
-                _ if !busy => return freed.unwrap_or(0),
-                _ => {}
+            continue;
+        }
+        if len < solo {
+            for k in start..start + len {
+                let Some(i) = s.live(k) else {
+                    continue;
+                };
+                let slot = match s.slot_rays.iter().position(Option::is_none) {
+                    Some(free) => free,
+                    None => advance(tree, s, counters, any_hit, true),
+                };
+                s.descents[slot].start(child);
+                s.slot_rays[slot] = Some(i as u32);
+                if slots == 1 {
+                    advance(tree, s, counters, any_hit, false);
+                }
             }
+            continue;
+        }
+        let node = tree.node(child);
+        counters.node_fetches += 1;
+        let tests_before = counters.node_tests;
+        let entered = tree.filter(s, node, start..start + len, counters);
+        let tests = counters.node_tests - tests_before;
+        s.tally.filter_node_tests += tests;
+        if entered.count_ones() <= 1 {
+            s.tally.unsplit_node_tests += tests;
+        }
+        // Children's lists are appended farthest first along the cluster's mean
+        // direction, so the nearest is on top of the stack and at the arena's end.
+        let (lanes, m) = wide::lanes_by(entered, T::centre_dot(node, mean).map(|c| -c));
+        let (children, counts) = T::lanes(node);
+        // Each child's list is written without a branch per ray: every ray is written at
+        // the list's end, which moves on only for a ray that entered the child (which
+        // ray enters is close to a coin toss, so a branch would often be mispredicted).
+        let end = start + len;
+        s.arena.resize(end + m * len + 1, (0, 0.0));
+        let (parent, lists) = s.arena.split_at_mut(end);
+        let parent = &parent[start..];
+        let mut pos = 0;
+        for &lane in &lanes[..m] {
+            let list_start = pos;
+            for ((&(ray, _), mask), near) in parent.iter().zip(&s.masks).zip(T::nears(&s.nears)) {
+                lists[pos] = (ray, near[lane]);
+                pos += usize::from(mask >> lane & 1);
+            }
+            tree.prefetch((children[lane], counts[lane]));
+            s.stack.push((
+                children[lane],
+                counts[lane],
+                (end + list_start) as u32,
+                (pos - list_start) as u32,
+            ));
+        }
+        s.arena.truncate(end + pos);
+    }
+    advance(tree, s, counters, any_hit, false);
+}
+
+/// Advances the handed-over descents in turn, one node or leaf each, until one ends
+/// (`until_one`; its slot is returned) or until all have. A ray may be in a descent while
+/// the stream, or another of its descents, tests it elsewhere: each reads and improves the
+/// same best hit, and the exact tests make the closest hit independent of that order.
+#[inline(always)]
+fn advance<const N: usize, T: StreamTree<N>>(
+    tree: &T,
+    s: &mut StreamScratch,
+    counters: &mut TraceCounters,
+    any_hit: bool,
+    until_one: bool,
+) -> usize {
+    loop {
+        let (mut freed, mut busy) = (None, false);
+        for (slot, (ray, d)) in s.slot_rays.iter_mut().zip(&mut s.descents).enumerate() {
+            let Some(i) = *ray else {
+                continue;
+            };
+            let (i, best) = (i as usize, &mut s.best[i as usize]);
+            if tree.step(&s.prepared[i], d, counters, any_hit, best) {
+                busy = true;
+                continue;
+            }
+            if any_hit && best.is_hit() {
+                best.t = FINISHED;
+            }
+            *ray = None;
+            freed = Some(slot);
+        }
+        match freed {
+            Some(slot) if until_one => return slot,
+            _ if !busy => return freed.unwrap_or(0),
+            _ => {}
         }
     }
 }

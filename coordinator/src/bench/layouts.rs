@@ -96,6 +96,19 @@ pub struct EightWideRound {
     pub eight_nodes: usize,
     /// Rays whose eight-wide hit differs from per-ray traversal's (must be 0).
     pub disagreements: usize,
+    /// M rays/s [`INTERLEAVE`] rays at once in the Morton order of their pixels (as a
+    /// render's wavefront meets them), four-wide and eight-wide.
+    pub four_pixel_interleaved: f64,
+    pub eight_pixel_interleaved: f64,
+    /// M rays/s of the clusters' streams, four-wide and eight-wide (the rays copied into
+    /// cluster order first, as for [`Bounds`]).
+    pub four_stream: f64,
+    pub eight_stream: f64,
+    /// Node fetches per ray of those streams.
+    pub four_stream_fetches_per_ray: f64,
+    pub eight_stream_fetches_per_ray: f64,
+    /// Rays whose eight-wide stream hit differs from per-ray traversal's (must be 0).
+    pub stream_disagreements: usize,
 }
 
 /// Two bounds on what clustering could gain on the same rays, one thread, in rounds (the
@@ -372,15 +385,31 @@ fn sweep_treelets(
 }
 
 /// Traces `rays` per ray over the four-wide tree and over the eight-wide one, one ray at a
-/// time and [`INTERLEAVE`] at once, back to back, three rounds; `expected` holds per-ray
-/// traversal's hits. Empty where the CPU has no AVX2.
-fn eight_wide_rounds(prepared: &Prepared, rays: &[Ray], expected: &[Hit]) -> Vec<EightWideRound> {
+/// time and [`INTERLEAVE`] at once, then [`INTERLEAVE`] at once in the order of `pixels`,
+/// then as `clustering`'s streams, each back to back, three rounds; `expected` holds
+/// per-ray traversal's hits. Empty where the CPU has no AVX2.
+fn eight_wide_rounds(
+    prepared: &Prepared,
+    rays: &[Ray],
+    expected: &[Hit],
+    pixels: &[u64],
+    clustering: &cluster::Clustering,
+) -> Vec<EightWideRound> {
     #[cfg(target_arch = "x86_64")]
     if let Some(e) = prepared.bvh.eight_wide() {
         let bvh = &prepared.bvh;
         let ids: Vec<u32> = (0..rays.len() as u32).collect();
         let n = rays.len().max(1) as f64;
         let mut hits = vec![Hit::MISS; rays.len()];
+        let by_pixel = in_key_order(rays, pixels.iter().copied());
+        let by_cluster: Vec<Ray> = clustering.order.iter().map(|&i| rays[i as usize]).collect();
+        let expected_by_cluster: Vec<Hit> = clustering
+            .order
+            .iter()
+            .map(|&i| expected[i as usize])
+            .collect();
+        let (mut four_scratch, mut eight_scratch) =
+            (StreamScratch::default(), StreamScratch::default());
         let mut rounds = Vec::new();
         for _ in 0..3 {
             let mut round = EightWideRound {
@@ -407,11 +436,47 @@ fn eight_wide_rounds(prepared: &Prepared, rays: &[Ray], expected: &[Hit]) -> Vec
                 round.four_node_tests_per_ray = four.node_tests as f64 / n;
                 round.eight_node_tests_per_ray = eight.node_tests as f64 / n;
             }
+            let mut no_counts = TraceCounters::default();
+            let start = Instant::now();
+            bvh.closest_interleaved(&by_pixel, &ids, &mut hits, &mut no_counts, INTERLEAVE);
+            round.four_pixel_interleaved = mrays_per_s(rays.len(), start);
+            let start = Instant::now();
+            bvh.closest_interleaved_eight(
+                &e,
+                &by_pixel,
+                &ids,
+                &mut hits,
+                &mut no_counts,
+                INTERLEAVE,
+            );
+            round.eight_pixel_interleaved = mrays_per_s(rays.len(), start);
+            let (mut four, mut eight) = (TraceCounters::default(), TraceCounters::default());
+            let start = Instant::now();
+            for cl in &clustering.clusters {
+                let range = cl.start as usize..(cl.start + cl.len) as usize;
+                let (ids, out) = (&ids[range.clone()], &mut hits[range]);
+                bvh.closest_stream(&by_cluster, ids, out, &mut four, &mut four_scratch);
+            }
+            round.four_stream = mrays_per_s(rays.len(), start);
+            let start = Instant::now();
+            for cl in &clustering.clusters {
+                let range = cl.start as usize..(cl.start + cl.len) as usize;
+                let (ids, out) = (&ids[range.clone()], &mut hits[range]);
+                bvh.closest_stream_eight(&e, &by_cluster, ids, out, &mut eight, &mut eight_scratch);
+            }
+            round.eight_stream = mrays_per_s(rays.len(), start);
+            round.stream_disagreements = hits
+                .iter()
+                .zip(&expected_by_cluster)
+                .filter(|(a, b)| a != b)
+                .count();
+            round.four_stream_fetches_per_ray = four.node_fetches as f64 / n;
+            round.eight_stream_fetches_per_ray = eight.node_fetches as f64 / n;
             rounds.push(round);
         }
         return rounds;
     }
-    let _ = (prepared, rays, expected);
+    let _ = (prepared, rays, expected, pixels, clustering);
     Vec::new()
 }
 
@@ -671,7 +736,7 @@ pub fn compare(
         &options.interleave_sweep,
     );
     let treelet_sweep = sweep_treelets(prepared, &rays, &clustering, &hits, &options.treelet_sweep);
-    let eight_wide = eight_wide_rounds(prepared, &rays, &hits);
+    let eight_wide = eight_wide_rounds(prepared, &rays, &hits, &pixels, &clustering);
     let n = rays.len().max(1) as f64;
     let bounds = bounds(prepared, &rays, &hits, &pixels, &clustering);
     Ok(LayoutResult {

@@ -624,7 +624,7 @@ fn markdown(report: &BenchReport) -> String {
         .iter()
         .any(|s| !s.layouts.eight_wide.is_empty())
     {
-        md.push_str("\nEight-wide nodes (an experiment: per-ray traversal only, no render uses them), the same depth-1 rays, one thread, back to back with the four-wide tree in each round; the same leaves, boxes tested in the eight lanes of AVX2 with the four-wide test's operations:\n\n| scene | round | nodes, four / eight | one at a time, four Mrays/s | eight | eight / four | 8 at once, four Mrays/s | eight | eight / four | node visits/ray, four / eight | node tests/ray, four / eight | hits differing |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|---:|\n");
+        md.push_str("\nEight-wide nodes (an experiment: no render uses them), the same depth-1 rays, one thread, back to back with the four-wide tree in each round; the same leaves, boxes tested in the eight lanes of AVX2 with the four-wide test's operations:\n\n| scene | round | nodes, four / eight | one at a time, four Mrays/s | eight | eight / four | 8 at once, four Mrays/s | eight | eight / four | node visits/ray, four / eight | node tests/ray, four / eight | hits differing |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|---:|\n");
         for s in &report.scenes {
             for (k, r) in s.layouts.eight_wide.iter().enumerate() {
                 md.push_str(&format!(
@@ -643,6 +643,26 @@ fn markdown(report: &BenchReport) -> String {
                     r.four_node_tests_per_ray,
                     r.eight_node_tests_per_ray,
                     r.disagreements
+                ));
+            }
+        }
+        md.push_str("\nThe same trees under the streams, the same rounds: the clusters' streams against per-ray traversal 8 at once in pixel order (the order a render's wavefront meets the rays), each tree against itself and against the other, the rays copied into each order first:\n\n| scene | round | streams, four Mrays/s | eight | eight / four | pixel order 8 at once, four Mrays/s | eight | eight / four | streams / pixel order, four | eight | stream node fetches/ray, four / eight | stream hits differing |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|\n");
+        for s in &report.scenes {
+            for (k, r) in s.layouts.eight_wide.iter().enumerate() {
+                md.push_str(&format!(
+                    "| {} | {k} | {:.3} | {:.3} | {:.2}× | {:.3} | {:.3} | {:.2}× | {:.2}× | {:.2}× | {:.1} / {:.1} | {} |\n",
+                    s.scene,
+                    r.four_stream,
+                    r.eight_stream,
+                    r.eight_stream / r.four_stream,
+                    r.four_pixel_interleaved,
+                    r.eight_pixel_interleaved,
+                    r.eight_pixel_interleaved / r.four_pixel_interleaved,
+                    r.four_stream / r.four_pixel_interleaved,
+                    r.eight_stream / r.eight_pixel_interleaved,
+                    r.four_stream_fetches_per_ray,
+                    r.eight_stream_fetches_per_ray,
+                    r.stream_disagreements
                 ));
             }
         }
