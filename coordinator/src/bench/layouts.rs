@@ -279,6 +279,9 @@ fn bounds(
 #[derive(Debug, Serialize)]
 pub struct SoloRun {
     pub round: usize,
+    /// Lanes per node of the tree the streams descend: 4, or 8 for the eight-wide
+    /// experiment (swept too where the CPU has AVX2).
+    pub width: usize,
     /// [`StreamScratch::solo_below`].
     pub solo_below: usize,
     /// [`StreamScratch::interleave`].
@@ -520,6 +523,13 @@ fn sweep_solo(
         .collect();
     let n = rays.len().max(1) as f64;
     let mut scratch = StreamScratch::default();
+    #[cfg(target_arch = "x86_64")]
+    let eight = prepared.bvh.eight_wide();
+    let widths: &[usize] = if cfg!(target_arch = "x86_64") {
+        &[4, 8]
+    } else {
+        &[4]
+    };
     for round in 0..3 {
         let mut c = TraceCounters::default();
         let start = Instant::now();
@@ -527,19 +537,40 @@ fn sweep_solo(
             std::hint::black_box(prepared.bvh.closest(r, &mut c));
         }
         let unsorted = mrays_per_s(rays.len(), start);
-        for &(solo, interleave) in &settings {
+        for (&(solo, interleave), &width) in settings
+            .iter()
+            .flat_map(|s| widths.iter().map(move |w| (s, w)))
+        {
             scratch.solo_below = solo;
             scratch.interleave = interleave;
             let mut c = TraceCounters::default();
             let start = Instant::now();
-            trace_streams(prepared, rays, clustering, hits, &mut c, &mut scratch);
+            if width == 4 {
+                trace_streams(prepared, rays, clustering, hits, &mut c, &mut scratch);
+            } else {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let Some(e) = &eight else {
+                        continue;
+                    };
+                    for cl in &clustering.clusters {
+                        let range = cl.start as usize..(cl.start + cl.len) as usize;
+                        let ids = &clustering.order[range.clone()];
+                        let out = &mut hits[range];
+                        prepared
+                            .bvh
+                            .closest_stream_eight(e, rays, ids, out, &mut c, &mut scratch);
+                    }
+                }
+            }
             let v = mrays_per_s(rays.len(), start);
             eprintln!(
-                "bench: solo sweep round {round}: below {solo}, {interleave} at once: {v:.3} Mrays/s, {:.2}x unsorted",
+                "bench: solo sweep round {round}: {width}-wide, below {solo}, {interleave} at once: {v:.3} Mrays/s, {:.2}x unsorted",
                 v / unsorted
             );
             runs.push(SoloRun {
                 round,
+                width,
                 solo_below: solo,
                 interleave,
                 mrays_per_s: v,

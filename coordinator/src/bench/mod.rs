@@ -576,13 +576,14 @@ fn markdown(report: &BenchReport) -> String {
         .iter()
         .any(|s| !s.layouts.solo_sweep.is_empty())
     {
-        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal of the same round:\n\n| scene | round | hand-off below | descents at once | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
+        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal (four-wide) of the same round; where the CPU has AVX2 each setting also over the eight-wide tree (an experiment):\n\n| scene | round | node width | hand-off below | descents at once | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for s in &report.scenes {
             for r in &s.layouts.solo_sweep {
                 md.push_str(&format!(
-                    "| {} | {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
+                    "| {} | {} | {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
                     s.scene,
                     r.round,
+                    r.width,
                     r.solo_below,
                     r.interleave,
                     r.mrays_per_s,
