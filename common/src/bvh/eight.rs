@@ -7,8 +7,10 @@
 //! in the eight lanes of AVX2 with exactly the operations of the four-wide test
 //! ([`PreparedRay::enter4`]) lane by lane, so each box gets the same conservative answer and
 //! the closest hit is exactly the per-ray one (the module documentation of [`super`]).
-//! Per-ray traversal (one ray or several at once) and the streams (`stream.rs`, whose
-//! traversal is generic over the tree) are written for it; occlusion only as streams.
+//! Descents and streams are written once over the `Tree` trait (`mod.rs`, `stream.rs`);
+//! over this tree the benchmark runs closest hits per ray (one ray or several at once) and
+//! as streams, and the tests also occlusion as streams. Its node test and the whole
+//! traversal around it run compiled for AVX2 ([`EightRun`]).
 
 use std::arch::x86_64::{__m256, _CMP_GT_OQ, _CMP_LE_OQ, _CMP_LT_OQ};
 
@@ -16,8 +18,8 @@ use glam::Vec3;
 use pulp::x86::V3;
 
 use super::stream::{self, Nears, StreamScratch, StreamTree};
-use super::wide::{self, Node4, PreparedRay, WIDEN};
-use super::{Bvh, Descent, TraceCounters, reported, unfound};
+use super::wide::{Node4, PreparedRay, WIDEN};
+use super::{Bvh, TraceCounters, Tree, interleaved, reported};
 use crate::ray::{Hit, Ray};
 
 /// An eight-wide node (four cache lines), its boxes stored lane by lane.
@@ -153,15 +155,14 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        counters.rays += ids.len() as u64;
-        if e.is_empty() {
-            out.fill(Hit::MISS);
-            return;
-        }
-        let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
         let tree = self.eight(e);
-        tree.simd
-            .vectorize(|| tree.interleave(&rays, out, counters, at_once));
+        tree.simd.vectorize(EightRun {
+            tree,
+            rays,
+            ids,
+            counters,
+            job: Job::Interleaved { out, at_once },
+        });
     }
 
     /// As [`Bvh::closest_stream`], over the eight-wide tree `e` of this BVH.
@@ -207,37 +208,61 @@ impl Bvh {
         any_hit: bool,
     ) {
         let tree = self.eight(e);
-        tree.simd.vectorize(EightStream {
+        tree.simd.vectorize(EightRun {
             tree,
             rays,
             ids,
             counters,
-            scratch,
-            any_hit,
+            job: Job::Stream { scratch, any_hit },
         });
     }
 }
 
-/// An eight-wide stream to trace, as the function pulp's `vectorize` compiles for AVX2. A
-/// closure would not do: its body is a function of its own, which the compiler may leave
-/// uninlined and then compile without AVX2, making every intrinsic in it a call (the
+/// A traversal of the eight-wide tree, as the function pulp's `vectorize` compiles for
+/// AVX2. A closure would not do: its body is a function of its own, which the compiler may
+/// leave uninlined and then compile without AVX2, making every intrinsic in it a call (the
 /// streams traced a seventh as fast). `call` is always inlined.
-struct EightStream<'a> {
+struct EightRun<'a> {
     tree: Eight<'a>,
     rays: &'a [Ray],
     ids: &'a [u32],
     counters: &'a mut TraceCounters,
-    scratch: &'a mut StreamScratch,
-    any_hit: bool,
+    job: Job<'a>,
 }
 
-impl pulp::NullaryFnOnce for EightStream<'_> {
+/// What an [`EightRun`] traces.
+enum Job<'a> {
+    /// Closest hits, per ray, `at_once` at a time.
+    Interleaved { out: &'a mut [Hit], at_once: usize },
+    /// Closest hits or occlusion as one stream, into the scratch's best hits.
+    Stream {
+        scratch: &'a mut StreamScratch,
+        any_hit: bool,
+    },
+}
+
+impl pulp::NullaryFnOnce for EightRun<'_> {
     type Output = ();
 
     #[inline(always)]
     fn call(self) {
-        let s = self;
-        stream::stream(&s.tree, s.rays, s.ids, s.counters, s.scratch, s.any_hit);
+        let EightRun {
+            tree,
+            rays,
+            ids,
+            counters,
+            job,
+        } = self;
+        match job {
+            Job::Interleaved { out, at_once } => {
+                interleaved(&tree, rays, ids, counters, at_once, false, |k, best| {
+                    out[k] = reported(best);
+                });
+            }
+            Job::Stream { scratch, any_hit } => {
+                stream::stream(&tree, rays, ids, counters, scratch, any_hit);
+            }
+        }
     }
 }
 
@@ -251,50 +276,6 @@ struct Eight<'a> {
 }
 
 impl Eight<'_> {
-    /// The slot loop of [`Bvh::in_turn`], over eight-wide steps. Kept apart: `in_turn` taking
-    /// the step as a closure traced 0.98-1.03 times the four-wide tree 8 at once here,
-    /// against 1.03-1.20 times for this copy, in two alternating runs (BENCHMARKS.md).
-    #[inline(always)]
-    fn interleave(
-        &self,
-        rays: &[Ray],
-        out: &mut [Hit],
-        counters: &mut TraceCounters,
-        at_once: usize,
-    ) {
-        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
-        let mut next = 0;
-        while slots.len() < at_once.max(1) && next < rays.len() {
-            let mut d = Descent::new();
-            d.start(0);
-            slots.push((next, PreparedRay::new(&rays[next]), d, unfound(&rays[next])));
-            next += 1;
-        }
-        let mut active = vec![true; slots.len()];
-        let mut live = slots.len();
-        while live > 0 {
-            for (slot, on) in slots.iter_mut().zip(active.iter_mut()) {
-                if !*on {
-                    continue;
-                }
-                let (k, pr, d, best) = slot;
-                if self.step(pr, d, counters, |_, _| false, best) {
-                    continue;
-                }
-                out[*k] = reported(best);
-                if let Some(r) = rays.get(next) {
-                    d.start(0);
-                    (*pr, *best) = (PreparedRay::new(r), unfound(r));
-                    *k = next;
-                    next += 1;
-                } else {
-                    *on = false;
-                    live -= 1;
-                }
-            }
-        }
-    }
-
     /// [`Bvh::prefetch`] for the eight-wide tree: an inner node's four cache lines.
     #[inline(always)]
     fn prefetch(&self, (child, count): (u32, u16)) {
@@ -312,7 +293,7 @@ impl Eight<'_> {
 
     /// The four-wide test's operations, lane by lane, in eight lanes.
     #[inline(always)]
-    fn enter(simd: V3, pr: &PreparedRay, n: &Node8, t_max: f32) -> (u32, [f32; 8]) {
+    fn enter8(simd: V3, pr: &PreparedRay, n: &Node8, t_max: f32) -> (u32, [f32; 8]) {
         let avx = simd.avx;
         let load = |v: &[f32; 8]| -> __m256 { bytemuck::cast(*v) };
         let widen = avx._mm256_set1_ps(WIDEN);
@@ -343,59 +324,17 @@ impl Eight<'_> {
         let mask = avx._mm256_movemask_ps(entered) as u32 & n.valid;
         (mask, bytemuck::cast(t0))
     }
-
-    /// [`Bvh::step`] over the eight-wide tree.
-    #[inline(always)]
-    fn step(
-        &self,
-        pr: &PreparedRay,
-        d: &mut Descent,
-        counters: &mut TraceCounters,
-        stop: impl Fn(&Hit, u32) -> bool,
-        best: &mut Hit,
-    ) -> bool {
-        let (child, count) = d.current;
-        if count > 0 {
-            if self.bvh.leaf(pr, (child, count), counters, stop, best) {
-                return false;
-            }
-        } else {
-            let node = &self.nodes[child as usize];
-            counters.node_fetches += 1;
-            counters.node_tests += u64::from(node.valid.count_ones());
-            let (mask, nears) = Self::enter(self.simd, pr, node, best.t);
-            if mask != 0 {
-                let (order, n) = wide::lanes_by(mask, nears);
-                for &lane in order[1..n].iter().rev() {
-                    d.stack
-                        .push((node.child[lane], node.count[lane], nears[lane]));
-                }
-                d.current = (node.child[order[0]], node.count[order[0]]);
-                self.prefetch(d.current);
-                return true;
-            }
-        }
-        loop {
-            match d.stack.pop() {
-                Some((next, count, near)) if near <= best.t * WIDEN => {
-                    d.current = (next, count);
-                    self.prefetch(d.current);
-                    return true;
-                }
-                Some(_) => {}
-                None => return false,
-            }
-        }
-    }
 }
 
-impl StreamTree<8> for Eight<'_> {
+impl Tree<8> for Eight<'_> {
     type Node = Node8;
 
+    #[inline(always)]
     fn bvh(&self) -> &Bvh {
         self.bvh
     }
 
+    #[inline(always)]
     fn is_empty(&self) -> bool {
         self.nodes.is_empty()
     }
@@ -411,15 +350,6 @@ impl StreamTree<8> for Eight<'_> {
     }
 
     #[inline(always)]
-    fn centre_dot(n: &Node8, d: Vec3) -> [f32; 8] {
-        std::array::from_fn(|l| {
-            (n.min[0][l] + n.max[0][l]) * d.x
-                + (n.min[1][l] + n.max[1][l]) * d.y
-                + (n.min[2][l] + n.max[2][l]) * d.z
-        })
-    }
-
-    #[inline(always)]
     fn valid(node: &Node8) -> u32 {
         node.valid
     }
@@ -427,7 +357,23 @@ impl StreamTree<8> for Eight<'_> {
     /// One ray per instruction, its eight lanes the node's eight boxes.
     #[inline(always)]
     fn enter(&self, pr: &PreparedRay, node: &Node8, t_max: f32) -> (u32, [f32; 8]) {
-        Self::enter(self.simd, pr, node, t_max)
+        Self::enter8(self.simd, pr, node, t_max)
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, subtree: (u32, u16)) {
+        Eight::prefetch(self, subtree);
+    }
+}
+
+impl StreamTree<8> for Eight<'_> {
+    #[inline(always)]
+    fn centre_dot(n: &Node8, d: Vec3) -> [f32; 8] {
+        std::array::from_fn(|l| {
+            (n.min[0][l] + n.max[0][l]) * d.x
+                + (n.min[1][l] + n.max[1][l]) * d.y
+                + (n.min[2][l] + n.max[2][l]) * d.z
+        })
     }
 
     #[inline(always)]
@@ -438,23 +384,6 @@ impl StreamTree<8> for Eight<'_> {
     #[inline(always)]
     fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; 8]> {
         &mut nears.eight
-    }
-
-    #[inline(always)]
-    fn prefetch(&self, subtree: (u32, u16)) {
-        Eight::prefetch(self, subtree);
-    }
-
-    #[inline(always)]
-    fn step(
-        &self,
-        pr: &PreparedRay,
-        d: &mut Descent,
-        counters: &mut TraceCounters,
-        any_hit: bool,
-        best: &mut Hit,
-    ) -> bool {
-        Eight::step(self, pr, d, counters, |_, _| any_hit, best)
     }
 }
 

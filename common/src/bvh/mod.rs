@@ -221,7 +221,7 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        self.interleaved(rays, ids, counters, at_once, false, |k, best| {
+        interleaved(self, rays, ids, counters, at_once, false, |k, best| {
             out[k] = reported(best);
         });
     }
@@ -236,85 +236,9 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        self.interleaved(rays, ids, counters, at_once, true, |k, best| {
+        interleaved(self, rays, ids, counters, at_once, true, |k, best| {
             out[k] = best.is_hit();
         });
-    }
-
-    /// Traces the rays `ids` `at_once` at a time, calling `done(k, best)` as the ray of
-    /// `ids[k]` ends; `any_hit` ends a ray at its first hit.
-    fn interleaved<F: FnMut(usize, &Hit)>(
-        &self,
-        rays: &[Ray],
-        ids: &[u32],
-        counters: &mut TraceCounters,
-        at_once: usize,
-        any_hit: bool,
-        mut done: F,
-    ) {
-        counters.rays += ids.len() as u64;
-        if self.nodes.is_empty() {
-            (0..ids.len()).for_each(|k| done(k, &Hit::MISS));
-            return;
-        }
-        // Gathered first, as a stream gathers its rays (see `stream.rs`).
-        let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
-        // Ray k's descent restarts at the root, with its prepared ray and no hit yet.
-        let begin = |_: &mut F, k: usize, d: &mut Descent| {
-            let r = rays.get(k)?;
-            d.start(0);
-            Some((PreparedRay::new(r), unfound(r)))
-        };
-        let finish = |done: &mut F, k: usize, best: &Hit| done(k, best);
-        self.in_turn(at_once, counters, any_hit, &mut done, begin, finish);
-    }
-
-    /// Runs descents 0, 1, 2, ..., `at_once` of them advanced in turn one node each, so that
-    /// their cache misses overlap. `begin(state, k, d)` starts the k-th in `d` and gives its
-    /// prepared ray and best hit so far, or `None` when there is no k-th;
-    /// `finish(state, k, best)` takes its best hit when it ends. Slots are refilled in place,
-    /// since a descent holds its whole stack.
-    #[inline(always)]
-    fn in_turn<S>(
-        &self,
-        at_once: usize,
-        counters: &mut TraceCounters,
-        any_hit: bool,
-        state: &mut S,
-        begin: impl Fn(&mut S, usize, &mut Descent) -> Option<(PreparedRay, Hit)>,
-        mut finish: impl FnMut(&mut S, usize, &Hit),
-    ) {
-        let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
-        while slots.len() < at_once.max(1) {
-            let (k, mut d) = (slots.len(), Descent::new());
-            let Some((pr, best)) = begin(state, k, &mut d) else {
-                break;
-            };
-            slots.push((k, pr, d, best));
-        }
-        let mut next = slots.len();
-        let mut live = slots.len();
-        let mut active = vec![true; slots.len()];
-        while live > 0 {
-            for (slot, on) in slots.iter_mut().zip(active.iter_mut()) {
-                if !*on {
-                    continue;
-                }
-                let (k, pr, d, best) = slot;
-                if self.step(pr, d, counters, |_, _| any_hit, best) {
-                    continue;
-                }
-                finish(state, *k, best);
-                if let Some(started) = begin(state, next, d) {
-                    (*pr, *best) = started;
-                    *k = next;
-                    next += 1;
-                } else {
-                    *on = false;
-                    live -= 1;
-                }
-            }
-        }
     }
 
     /// Depth-first traversal, nearest child first; `stop(best, prim)` ends it after a hit.
@@ -334,58 +258,7 @@ impl Bvh {
         let mut d = Descent::new();
         d.start(0);
         let pr = PreparedRay::new(ray);
-        while self.step(&pr, &mut d, counters, &stop, best) {}
-    }
-
-    /// Advances the depth-first descent `d` (nearest child first, improving `best`) by one
-    /// node or leaf; false once it is done, or when `stop(best, prim)` ends it after a hit.
-    /// Ray-stream traversal hands its rays to such descents once few of them share a
-    /// subtree, and advances several at once (see `stream.rs`).
-    #[inline(always)]
-    fn step(
-        &self,
-        pr: &PreparedRay,
-        d: &mut Descent,
-        counters: &mut TraceCounters,
-        stop: impl Fn(&Hit, u32) -> bool,
-        best: &mut Hit,
-    ) -> bool {
-        let (child, count) = d.current;
-        if count > 0 {
-            if self.leaf(pr, (child, count), counters, stop, best) {
-                return false;
-            }
-        } else {
-            let node = &self.nodes[child as usize];
-            counters.node_fetches += 1;
-            counters.node_tests += u64::from(node.valid.count_ones());
-            let (mask, t0) = pr.enter4(node, best.t);
-            if mask != 0 {
-                let nears = t0.to_array();
-                let (order, n) = wide::lanes_by(mask, nears);
-                for &lane in order[1..n].iter().rev() {
-                    d.stack
-                        .push((node.child[lane], node.count[lane], nears[lane]));
-                }
-                d.current = (node.child[order[0]], node.count[order[0]]);
-                self.prefetch(d.current);
-                return true;
-            }
-        }
-        // Pop the next subtree that can still hold a hit no farther than the best one.
-        loop {
-            match d.stack.pop() {
-                // The same error margin as the node test: a near distance computed a few
-                // ulps too far must not cull a hit at the best distance.
-                Some((next, count, near)) if near <= best.t * WIDEN => {
-                    d.current = (next, count);
-                    self.prefetch(d.current);
-                    return true;
-                }
-                Some(_) => {}
-                None => return false,
-            }
-        }
+        while step(self, &pr, &mut d, counters, &stop, best) {}
     }
 }
 
@@ -442,6 +315,195 @@ impl Bvh {
             let node = &self.nodes[first];
             prefetch_read_data::<_, 3>(&node.min);
             prefetch_read_data::<_, 3>(&node.child);
+        }
+    }
+}
+
+/// What traversal needs of a tree whose nodes have `N` lanes: the four-wide tree of a
+/// [`Bvh`], or its eight-wide copy (`eight.rs`). Both name the BVH's leaves. Descents
+/// ([`step`], [`in_turn`], [`interleaved`]) and streams (`stream.rs`) are written once, over
+/// this.
+trait Tree<const N: usize>: Sized {
+    type Node;
+    /// The BVH whose leaves (triangles) the tree's leaf lanes name.
+    fn bvh(&self) -> &Bvh;
+    fn is_empty(&self) -> bool;
+    /// Inner node `index` (the root is 0).
+    fn node(&self, index: u32) -> &Self::Node;
+    /// A node's children and leaf counts, by lane.
+    fn lanes(node: &Self::Node) -> (&[u32; N], &[u16; N]);
+    /// Bit `i` set when lane `i` of `node` holds a child.
+    fn valid(node: &Self::Node) -> u32;
+    /// The node test: which of `node`'s children `pr` enters within `[0, t_max]` (bit per
+    /// lane), and each lane's entry distance.
+    fn enter(&self, pr: &PreparedRay, node: &Self::Node, t_max: f32) -> (u32, [f32; N]);
+    /// Asks for the subtree `(child, leaf count)` ahead of its visit ([`Bvh::prefetch`]).
+    fn prefetch(&self, subtree: (u32, u16));
+}
+
+impl Tree<4> for Bvh {
+    type Node = Node4;
+
+    #[inline(always)]
+    fn bvh(&self) -> &Bvh {
+        self
+    }
+
+    #[inline(always)]
+    fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    #[inline(always)]
+    fn node(&self, index: u32) -> &Node4 {
+        &self.nodes[index as usize]
+    }
+
+    #[inline(always)]
+    fn lanes(node: &Node4) -> (&[u32; 4], &[u16; 4]) {
+        (&node.child, &node.count)
+    }
+
+    #[inline(always)]
+    fn valid(node: &Node4) -> u32 {
+        node.valid
+    }
+
+    #[inline(always)]
+    fn enter(&self, pr: &PreparedRay, node: &Node4, t_max: f32) -> (u32, [f32; 4]) {
+        let (mask, near) = pr.enter4(node, t_max);
+        (mask, near.to_array())
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, subtree: (u32, u16)) {
+        Bvh::prefetch(self, subtree);
+    }
+}
+
+/// Advances the depth-first descent `d` of `tree` (nearest child first, improving `best`)
+/// by one node or leaf; false once it is done, or when `stop(best, prim)` ends it after a
+/// hit. Ray-stream traversal hands its rays to such descents once few of them share a
+/// subtree, and advances several at once (see `stream.rs`).
+#[inline(always)]
+fn step<const N: usize, T: Tree<N>>(
+    tree: &T,
+    pr: &PreparedRay,
+    d: &mut Descent,
+    counters: &mut TraceCounters,
+    stop: impl Fn(&Hit, u32) -> bool,
+    best: &mut Hit,
+) -> bool {
+    let (child, count) = d.current;
+    if count > 0 {
+        if tree.bvh().leaf(pr, (child, count), counters, stop, best) {
+            return false;
+        }
+    } else {
+        let node = tree.node(child);
+        counters.node_fetches += 1;
+        counters.node_tests += u64::from(T::valid(node).count_ones());
+        let (mask, nears) = tree.enter(pr, node, best.t);
+        if mask != 0 {
+            let (children, counts) = T::lanes(node);
+            let (order, n) = wide::lanes_by(mask, nears);
+            for &lane in order[1..n].iter().rev() {
+                d.stack.push((children[lane], counts[lane], nears[lane]));
+            }
+            d.current = (children[order[0]], counts[order[0]]);
+            tree.prefetch(d.current);
+            return true;
+        }
+    }
+    // Pop the next subtree that can still hold a hit no farther than the best one.
+    loop {
+        match d.stack.pop() {
+            // The same error margin as the node test: a near distance computed a few ulps
+            // too far must not cull a hit at the best distance.
+            Some((next, count, near)) if near <= best.t * WIDEN => {
+                d.current = (next, count);
+                tree.prefetch(d.current);
+                return true;
+            }
+            Some(_) => {}
+            None => return false,
+        }
+    }
+}
+
+/// Traces the rays `ids` of `rays` down `tree` `at_once` at a time, calling `done(k, best)`
+/// as the ray of `ids[k]` ends; `any_hit` ends a ray at its first hit.
+#[inline(always)]
+fn interleaved<const N: usize, T: Tree<N>, F: FnMut(usize, &Hit)>(
+    tree: &T,
+    rays: &[Ray],
+    ids: &[u32],
+    counters: &mut TraceCounters,
+    at_once: usize,
+    any_hit: bool,
+    mut done: F,
+) {
+    counters.rays += ids.len() as u64;
+    if tree.is_empty() {
+        (0..ids.len()).for_each(|k| done(k, &Hit::MISS));
+        return;
+    }
+    // Gathered first, as a stream gathers its rays (see `stream.rs`).
+    let rays: Vec<Ray> = ids.iter().map(|&id| rays[id as usize]).collect();
+    // Ray k's descent restarts at the root, with its prepared ray and no hit yet.
+    let begin = |_: &mut F, k: usize, d: &mut Descent| {
+        let r = rays.get(k)?;
+        d.start(0);
+        Some((PreparedRay::new(r), unfound(r)))
+    };
+    let finish = |done: &mut F, k: usize, best: &Hit| done(k, best);
+    in_turn(tree, at_once, counters, any_hit, &mut done, begin, finish);
+}
+
+/// Runs descents 0, 1, 2, ... of `tree`, `at_once` of them advanced in turn one node each, so that
+/// their cache misses overlap. `begin(state, k, d)` starts the k-th in `d` and gives its
+/// prepared ray and best hit so far, or `None` when there is no k-th;
+/// `finish(state, k, best)` takes its best hit when it ends. Slots are refilled in place,
+/// since a descent holds its whole stack.
+#[inline(always)]
+fn in_turn<const N: usize, T: Tree<N>, S>(
+    tree: &T,
+    at_once: usize,
+    counters: &mut TraceCounters,
+    any_hit: bool,
+    state: &mut S,
+    begin: impl Fn(&mut S, usize, &mut Descent) -> Option<(PreparedRay, Hit)>,
+    mut finish: impl FnMut(&mut S, usize, &Hit),
+) {
+    let mut slots: Vec<(usize, PreparedRay, Descent, Hit)> = Vec::new();
+    while slots.len() < at_once.max(1) {
+        let (k, mut d) = (slots.len(), Descent::new());
+        let Some((pr, best)) = begin(state, k, &mut d) else {
+            break;
+        };
+        slots.push((k, pr, d, best));
+    }
+    let mut next = slots.len();
+    let mut live = slots.len();
+    let mut active = vec![true; slots.len()];
+    while live > 0 {
+        for (slot, on) in slots.iter_mut().zip(active.iter_mut()) {
+            if !*on {
+                continue;
+            }
+            let (k, pr, d, best) = slot;
+            if step(tree, pr, d, counters, |_, _| any_hit, best) {
+                continue;
+            }
+            finish(state, *k, best);
+            if let Some(started) = begin(state, next, d) {
+                (*pr, *best) = started;
+                *k = next;
+                next += 1;
+            } else {
+                *on = false;
+                live -= 1;
+            }
         }
     }
 }

@@ -38,7 +38,9 @@ use pulp::x86::V3;
 
 #[cfg(target_arch = "x86_64")]
 use super::wide_avx::{self, Node4x2};
-use super::{Bvh, Descent, Node4, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
+use super::{
+    Bvh, Descent, Node4, PreparedRay, TraceCounters, Tree, WIDEN, reported, step, unfound, wide,
+};
 use crate::ray::{Hit, Ray};
 
 /// Buffers reused from cluster to cluster (one per thread).
@@ -95,24 +97,10 @@ pub(super) struct Nears {
     pub(super) eight: Vec<[f32; 8]>,
 }
 
-/// What a stream needs of the tree it descends, whose nodes have `N` lanes: the four-wide
-/// tree of a [`Bvh`], or its eight-wide copy (`eight.rs`). Both share the BVH's leaves.
-pub(super) trait StreamTree<const N: usize>: Sized {
-    type Node;
-    /// The BVH whose leaves the tree's leaf lanes name.
-    fn bvh(&self) -> &Bvh;
-    fn is_empty(&self) -> bool;
-    /// Inner node `index` (the root is 0).
-    fn node(&self, index: u32) -> &Self::Node;
-    /// A node's children and leaf counts, by lane.
-    fn lanes(node: &Self::Node) -> (&[u32; N], &[u16; N]);
+/// What a stream needs of a tree besides what descents need.
+pub(super) trait StreamTree<const N: usize>: Tree<N> {
     /// Lane by lane, the dot product of each child box's centre (times two) with `d`.
     fn centre_dot(node: &Self::Node, d: Vec3) -> [f32; N];
-    /// Bit `i` set when lane `i` of `node` holds a child.
-    fn valid(node: &Self::Node) -> u32;
-    /// The node test: which of `node`'s children `pr` enters within `[0, t_max]` (bit per
-    /// lane), and each lane's entry distance.
-    fn enter(&self, pr: &PreparedRay, node: &Self::Node, t_max: f32) -> (u32, [f32; N]);
     /// [`StreamScratch::filter`] for this tree's nodes; by default
     /// [`StreamScratch::filter_each`].
     #[inline(always)]
@@ -128,40 +116,9 @@ pub(super) trait StreamTree<const N: usize>: Sized {
     /// The entry distances the last filter wrote, and their buffer.
     fn nears(nears: &Nears) -> &[[f32; N]];
     fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; N]>;
-    /// [`Bvh::prefetch`] for this tree.
-    fn prefetch(&self, subtree: (u32, u16));
-    /// [`Bvh::step`] for this tree; `any_hit` ends the descent at its first hit.
-    fn step(
-        &self,
-        pr: &PreparedRay,
-        d: &mut Descent,
-        counters: &mut TraceCounters,
-        any_hit: bool,
-        best: &mut Hit,
-    ) -> bool;
 }
 
 impl StreamTree<4> for Bvh {
-    type Node = Node4;
-
-    fn bvh(&self) -> &Bvh {
-        self
-    }
-
-    fn is_empty(&self) -> bool {
-        self.nodes.is_empty()
-    }
-
-    #[inline(always)]
-    fn node(&self, index: u32) -> &Node4 {
-        &self.nodes[index as usize]
-    }
-
-    #[inline(always)]
-    fn lanes(node: &Node4) -> (&[u32; 4], &[u16; 4]) {
-        (&node.child, &node.count)
-    }
-
     #[inline(always)]
     fn centre_dot(node: &Node4, d: Vec3) -> [f32; 4] {
         node.centre_dot(d).to_array()
@@ -179,17 +136,6 @@ impl StreamTree<4> for Bvh {
     }
 
     #[inline(always)]
-    fn valid(node: &Node4) -> u32 {
-        node.valid
-    }
-
-    #[inline(always)]
-    fn enter(&self, pr: &PreparedRay, node: &Node4, t_max: f32) -> (u32, [f32; 4]) {
-        let (mask, near) = pr.enter4(node, t_max);
-        (mask, near.to_array())
-    }
-
-    #[inline(always)]
     fn nears(nears: &Nears) -> &[[f32; 4]] {
         &nears.four
     }
@@ -197,23 +143,6 @@ impl StreamTree<4> for Bvh {
     #[inline(always)]
     fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; 4]> {
         &mut nears.four
-    }
-
-    #[inline(always)]
-    fn prefetch(&self, subtree: (u32, u16)) {
-        Bvh::prefetch(self, subtree);
-    }
-
-    #[inline(always)]
-    fn step(
-        &self,
-        pr: &PreparedRay,
-        d: &mut Descent,
-        counters: &mut TraceCounters,
-        any_hit: bool,
-        best: &mut Hit,
-    ) -> bool {
-        Bvh::step(self, pr, d, counters, |_, _| any_hit, best)
     }
 }
 
@@ -564,7 +493,7 @@ fn advance<const N: usize, T: StreamTree<N>>(
                 continue;
             };
             let (i, best) = (i as usize, &mut s.best[i as usize]);
-            if tree.step(&s.prepared[i], d, counters, any_hit, best) {
+            if step(tree, &s.prepared[i], d, counters, |_, _| any_hit, best) {
                 busy = true;
                 continue;
             }

@@ -17,7 +17,9 @@
 //! does not cull. The closest hit is exactly the per-ray one whatever the order, by the exact
 //! tests and the tie rule (the module documentation of [`super`]).
 
-use super::{Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, reported, unfound, wide};
+use super::{
+    Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, in_turn, reported, unfound, wide,
+};
 use crate::ray::{Hit, Ray};
 
 /// The cut of one tree into treelets.
@@ -215,7 +217,7 @@ impl Bvh {
             }
         };
         let mut best = best;
-        self.in_turn(at_once, counters, false, &mut best, begin, merge);
+        in_turn(self, at_once, counters, false, &mut best, begin, merge);
     }
 }
 
