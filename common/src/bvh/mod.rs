@@ -460,9 +460,9 @@ fn interleaved<const N: usize, T: Tree<N>, F: FnMut(usize, &Hit)>(
     in_turn(tree, at_once, counters, any_hit, &mut done, begin, finish);
 }
 
-/// Runs descents 0, 1, 2, ... of `tree`, `at_once` of them advanced in turn one node each, so that
-/// their cache misses overlap. `begin(state, k, d)` starts the k-th in `d` and gives its
-/// prepared ray and best hit so far, or `None` when there is no k-th;
+/// Runs descents 0, 1, 2, ... of `tree`, `at_once` of them advanced in turn one node each,
+/// so that their cache misses overlap. `begin(state, k, d)` starts the k-th in `d` and gives
+/// its prepared ray and best hit so far, or `None` when there is no k-th;
 /// `finish(state, k, best)` takes its best hit when it ends. Slots are refilled in place,
 /// since a descent holds its whole stack.
 #[inline(always)]

@@ -29,6 +29,9 @@
 //! slot, and the stream goes on meanwhile. Each descent prefetches the node it will visit
 //! next, and the stream each child it pushes, so the fetches run while other work goes on.
 //! Prefetches are hints: they change no result.
+//!
+//! The traversal is written over the tree ([`StreamTree`], over the descents' `Tree`), so
+//! the eight-wide experiment (`eight.rs`) runs this same code with its own node test.
 
 use std::ops::Range;
 
