@@ -136,15 +136,6 @@ impl Bvh {
         Some(EightWide { nodes, simd })
     }
 
-    /// The eight-wide tree `e` of this BVH, with the leaves it shares.
-    fn eight<'a>(&'a self, e: &'a EightWide) -> Eight<'a> {
-        Eight {
-            bvh: self,
-            nodes: &e.nodes,
-            simd: e.simd,
-        }
-    }
-
     /// As [`Bvh::closest_interleaved`], over the eight-wide tree `e` of this BVH.
     pub fn closest_interleaved_eight(
         &self,
@@ -155,14 +146,7 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        let tree = self.eight(e);
-        tree.simd.vectorize(EightRun {
-            tree,
-            rays,
-            ids,
-            counters,
-            job: Job::Interleaved { out, at_once },
-        });
+        self.run_eight(e, rays, ids, counters, Job::Interleaved { out, at_once });
     }
 
     /// As [`Bvh::closest_stream`], over the eight-wide tree `e` of this BVH.
@@ -175,7 +159,11 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        self.stream_eight(e, rays, ids, counters, scratch, false);
+        let job = Job::Stream {
+            scratch: &mut *scratch,
+            any_hit: false,
+        };
+        self.run_eight(e, rays, ids, counters, job);
         for (o, b) in out.iter_mut().zip(scratch.best()) {
             *o = reported(b);
         }
@@ -191,29 +179,36 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        self.stream_eight(e, rays, ids, counters, scratch, true);
+        let job = Job::Stream {
+            scratch: &mut *scratch,
+            any_hit: true,
+        };
+        self.run_eight(e, rays, ids, counters, job);
         for (o, b) in out.iter_mut().zip(scratch.best()) {
             *o = b.is_hit();
         }
     }
 
-    /// [`stream::stream`] over the eight-wide tree, compiled for AVX2.
-    fn stream_eight(
+    /// Runs `job` over the eight-wide tree `e` of this BVH, compiled for AVX2.
+    fn run_eight(
         &self,
         e: &EightWide,
         rays: &[Ray],
         ids: &[u32],
         counters: &mut TraceCounters,
-        scratch: &mut StreamScratch,
-        any_hit: bool,
+        job: Job<'_>,
     ) {
-        let tree = self.eight(e);
+        let tree = Eight {
+            bvh: self,
+            nodes: &e.nodes,
+            simd: e.simd,
+        };
         tree.simd.vectorize(EightRun {
             tree,
             rays,
             ids,
             counters,
-            job: Job::Stream { scratch, any_hit },
+            job,
         });
     }
 }
