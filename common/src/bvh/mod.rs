@@ -568,7 +568,6 @@ mod tests {
     use crate::intersect::ShearedRay;
     use crate::procedural::cornell_spheres;
     use crate::ray::NO_HIT;
-    use crate::rng::PathKey;
 
     /// The closest hit by testing every triangle, with the same tie rule.
     fn brute_force(tris: &[[Vec3; 3]], ray: &Ray) -> Hit {
@@ -597,40 +596,17 @@ mod tests {
         let scene = cornell_spheres(3000).to_scene();
         let bvh = Bvh::build(&scene.positions);
         let mut counters = TraceCounters::default();
-        let n = 20_000u32;
-        let (mut rays, mut expects) = (Vec::new(), Vec::new());
-        for i in 0..n {
-            let k = PathKey::new(4, i, 0);
-            let origin = Vec3::new(
-                k.uniform(0, 0) * 1.8 - 0.9,
-                k.uniform(0, 1) * 1.8 + 0.1,
-                k.uniform(0, 2) * 1.8 - 0.9,
-            );
-            // A third of the rays aim exactly at a vertex, a third at an edge midpoint.
-            let tri = scene.positions[(k.uniform(0, 3) * scene.triangle_count() as f32) as usize];
-            let target = match i % 3 {
-                0 => tri[0],
-                1 => (tri[0] + tri[1]) * 0.5,
-                _ => Vec3::new(k.uniform(0, 4), k.uniform(0, 5), k.uniform(0, 6)) * 2.0 - Vec3::ONE,
-            };
-            let dir = (target - origin).normalize();
-            if !dir.is_finite() {
-                continue;
-            }
-            let t_max = if i % 5 == 0 {
-                (target - origin).length()
-            } else {
-                f32::INFINITY
-            };
-            let ray = Ray { origin, dir, t_max };
-            let expected = brute_force(&scene.positions, &ray);
-            assert_eq!(bvh.closest(&ray, &mut counters), expected, "ray {i}");
+        // A third of the rays aim exactly at a vertex, a third at an edge midpoint.
+        let rays = hard_rays(&scene, 20_000, 4);
+        let mut expects = Vec::new();
+        for (i, ray) in rays.iter().enumerate() {
+            let expected = brute_force(&scene.positions, ray);
+            assert_eq!(bvh.closest(ray, &mut counters), expected, "ray {i}");
             assert_eq!(
-                bvh.occluded(&ray, &mut counters),
+                bvh.occluded(ray, &mut counters),
                 expected.is_hit(),
                 "ray {i}"
             );
-            rays.push(ray);
             expects.push(expected);
         }
         assert!(counters.node_tests > 0 && counters.tri_tests > 0);
