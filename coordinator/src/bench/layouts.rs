@@ -244,21 +244,17 @@ fn bounds(
             }
         });
         let portable_stream = time(&mut || {
-            for cl in &clustering.clusters {
-                let range = cl.start as usize..(cl.start + cl.len) as usize;
-                let (ids, out) = (&seq[range.clone()], &mut out[range]);
+            each_cluster(clustering, &seq, &mut out, |ids, out| {
                 bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut portable);
-            }
+            });
         });
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
-        for cl in &clustering.clusters {
-            let range = cl.start as usize..(cl.start + cl.len) as usize;
-            let (ids, out) = (&seq[range.clone()], &mut out[range]);
+        each_cluster(clustering, &seq, &mut out, |ids, out| {
             cold_stream +=
                 time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
             hot_stream +=
                 time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
-        }
+        });
         rounds.push(BoundsRound {
             cold_per_ray: rate(cold),
             hot_per_ray: rate(hot),
@@ -455,18 +451,14 @@ fn eight_wide_rounds(
             round.eight_pixel_interleaved = mrays_per_s(rays.len(), start);
             let (mut four, mut eight) = (TraceCounters::default(), TraceCounters::default());
             let start = Instant::now();
-            for cl in &clustering.clusters {
-                let range = cl.start as usize..(cl.start + cl.len) as usize;
-                let (ids, out) = (&ids[range.clone()], &mut hits[range]);
+            each_cluster(clustering, &ids, &mut hits, |ids, out| {
                 bvh.closest_stream(&by_cluster, ids, out, &mut four, &mut four_scratch);
-            }
+            });
             round.four_stream = mrays_per_s(rays.len(), start);
             let start = Instant::now();
-            for cl in &clustering.clusters {
-                let range = cl.start as usize..(cl.start + cl.len) as usize;
-                let (ids, out) = (&ids[range.clone()], &mut hits[range]);
+            each_cluster(clustering, &ids, &mut hits, |ids, out| {
                 bvh.closest_stream_eight(&e, &by_cluster, ids, out, &mut eight, &mut eight_scratch);
-            }
+            });
             round.eight_stream = mrays_per_s(rays.len(), start);
             round.stream_disagreements = hits
                 .iter()
@@ -553,14 +545,10 @@ fn sweep_solo(
                     let Some(e) = &eight else {
                         continue;
                     };
-                    for cl in &clustering.clusters {
-                        let range = cl.start as usize..(cl.start + cl.len) as usize;
-                        let ids = &clustering.order[range.clone()];
-                        let out = &mut hits[range];
-                        prepared
-                            .bvh
-                            .closest_stream_eight(e, rays, ids, out, &mut c, &mut scratch);
-                    }
+                    each_cluster(clustering, &clustering.order, hits, |ids, out| {
+                        let bvh = &prepared.bvh;
+                        bvh.closest_stream_eight(e, rays, ids, out, &mut c, &mut scratch);
+                    });
                 }
             }
             let v = mrays_per_s(rays.len(), start);
@@ -592,15 +580,24 @@ fn trace_streams(
     counters: &mut TraceCounters,
     scratch: &mut StreamScratch,
 ) {
+    each_cluster(clustering, &clustering.order, hits, |ids, out| {
+        prepared
+            .bvh
+            .closest_stream(rays, ids, out, counters, scratch);
+    });
+}
+
+/// Calls `trace(ids, out)` for each cluster of `clustering` in turn, with the cluster's
+/// range of `ids` (the rays to trace) and of `hits` (where their hits go).
+fn each_cluster(
+    clustering: &cluster::Clustering,
+    ids: &[u32],
+    hits: &mut [Hit],
+    mut trace: impl FnMut(&[u32], &mut [Hit]),
+) {
     for c in &clustering.clusters {
         let range = c.start as usize..(c.start + c.len) as usize;
-        prepared.bvh.closest_stream(
-            rays,
-            &clustering.order[range.clone()],
-            &mut hits[range],
-            counters,
-            scratch,
-        );
+        trace(&ids[range.clone()], &mut hits[range]);
     }
 }
 
