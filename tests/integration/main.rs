@@ -2,6 +2,7 @@
 
 mod bad_input;
 mod bundled_scene;
+mod cache_misses;
 mod convergence;
 mod deploy;
 mod farm;

@@ -829,3 +829,116 @@ fn dump_rays(
     std::fs::write(&path, json.to_string())
         .with_context(|| format!("cannot write {}", path.display()))
 }
+
+/// What `clustrace bench --trace-once` traces, after the same preparation every time (the
+/// depth-1 rays, their clustering, and their copies in pixel and cluster order), so that
+/// under a cache simulator the difference between a run and the one of [`TraceOnce::None`]
+/// is the trace's own ([`super::cache_misses`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TraceOnce {
+    /// Nothing: the preparation alone.
+    None,
+    /// Per ray, [`INTERLEAVE`] at once, in the order the rays were made.
+    Unsorted,
+    /// Per ray, [`INTERLEAVE`] at once, in the Morton order of the rays' pixels (as a
+    /// render's wavefront meets them).
+    Pixel,
+    /// The clusters' streams, the rays in cluster order.
+    Streams,
+}
+
+/// The traversal's own counts of one [`trace_once`].
+#[derive(Debug, Default, Serialize, serde::Deserialize)]
+pub struct TraceOnceCounts {
+    pub rays: usize,
+    pub clusters: usize,
+    pub node_fetches: u64,
+    pub node_tests: u64,
+    pub tri_tests: u64,
+}
+
+/// Prepares `count` depth-1 rays of `prepared`'s scene as [`TraceOnce`] says, then traces
+/// them once as `what` names, on this thread.
+pub fn trace_once(
+    prepared: &Prepared,
+    params: &ClusterParams,
+    count: u32,
+    what: TraceOnce,
+) -> TraceOnceCounts {
+    let (rays, pixels): (Vec<Ray>, Vec<u64>) = bounce_rays(prepared, count).into_iter().unzip();
+    let ids: Vec<u32> = (0..rays.len() as u32).collect();
+    let (lo, hi) = prepared.bounds;
+    let clustering = cluster::cluster(&rays, &ids, lo, hi, params);
+    let by_pixel = in_key_order(&rays, pixels.iter().copied());
+    let by_cluster: Vec<Ray> = clustering.order.iter().map(|&i| rays[i as usize]).collect();
+    let mut hits = vec![Hit::MISS; rays.len()];
+    let mut counters = TraceCounters::default();
+    let bvh = &prepared.bvh;
+    match what {
+        TraceOnce::None => {}
+        TraceOnce::Unsorted | TraceOnce::Pixel => {
+            let rays = if what == TraceOnce::Pixel {
+                &by_pixel
+            } else {
+                &rays
+            };
+            bvh.closest_interleaved(rays, &ids, &mut hits, &mut counters, INTERLEAVE);
+        }
+        TraceOnce::Streams => {
+            let mut scratch = StreamScratch::default();
+            each_cluster(&clustering, &ids, &mut hits, |ids, out| {
+                bvh.closest_stream(&by_cluster, ids, out, &mut counters, &mut scratch);
+            });
+        }
+    }
+    std::hint::black_box(&hits);
+    TraceOnceCounts {
+        rays: rays.len(),
+        clusters: clustering.clusters.len(),
+        node_fetches: counters.node_fetches,
+        node_tests: counters.node_tests,
+        tri_tests: counters.tri_tests,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trace_once_traces_the_same_rays_in_each_order_and_nothing_for_none() {
+        let prepared =
+            Prepared::new(clustrace_common::procedural::cornell_spheres(2000).to_scene());
+        let params = ClusterParams::default();
+        let run = |what| trace_once(&prepared, &params, 20_000, what);
+        let (none, unsorted, pixel, streams) = (
+            run(TraceOnce::None),
+            run(TraceOnce::Unsorted),
+            run(TraceOnce::Pixel),
+            run(TraceOnce::Streams),
+        );
+        // The preparation is the same every time: a simulated run less `none` is the trace.
+        for r in [&unsorted, &pixel, &streams] {
+            assert_eq!((r.rays, r.clusters), (none.rays, none.clusters));
+        }
+        assert!(none.rays > 10_000, "{none:?}");
+        assert_eq!(
+            (none.node_fetches, none.node_tests, none.tri_tests),
+            (0, 0, 0)
+        );
+        // Per-ray traversal's work does not depend on the order: pixel order is a
+        // permutation of the same rays.
+        assert!(unsorted.node_tests > 0, "{unsorted:?}");
+        assert_eq!(
+            (pixel.node_fetches, pixel.node_tests, pixel.tri_tests),
+            (
+                unsorted.node_fetches,
+                unsorted.node_tests,
+                unsorted.tri_tests
+            )
+        );
+        // A stream fetches each node once for its cluster's rays.
+        assert!(streams.node_fetches < unsorted.node_fetches, "{streams:?}");
+    }
+}

@@ -15,9 +15,12 @@
 //! and the largest real model of `--shared` (MetalRoughSpheresNoTextures, 1 M triangles)
 //! when it is there.
 
+pub mod cache_misses;
 pub mod convergence;
 pub mod farm;
 mod layouts;
+
+pub use layouts::TraceOnce;
 
 /// The largest real model of ../shared/scenes (1 M triangles, 98 instanced spheres).
 const REAL_MODEL: &str = "MetalRoughSpheresNoTextures/glTF-Binary/MetalRoughSpheresNoTextures.glb";
@@ -45,6 +48,9 @@ pub enum BenchWhat {
     /// Run time against error: renders at 1, 2, 4, … spp in each mode against a reference
     /// (convergence.json, .csv, .md and a log-log plot convergence.svg).
     Convergence(convergence::ConvergenceArgs),
+    /// Cache misses and instructions per ray of each traversal order, counted by
+    /// cachegrind's cache simulator (cache-misses.json and .md; needs valgrind).
+    CacheMisses(cache_misses::CacheMissArgs),
 }
 
 /// Options of `clustrace bench`.
@@ -100,6 +106,9 @@ pub struct BenchArgs {
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
+    /// Depth-1 rays of the single-thread comparisons (default 1 M, quick 100 k).
+    #[arg(long)]
+    pub rays: Option<u32>,
     /// Also trace the depth-1 rays' clusters as streams that hand subtrees reached by fewer
     /// than each of these many rays to per-ray traversal (0: never), in three rounds, each
     /// against unsorted per-ray traversal of the same round.
@@ -118,6 +127,11 @@ pub struct BenchArgs {
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
     pub farm: bool,
+    /// Instead: per scene, prepare the rays-only benchmark's depth-1 rays, trace them once
+    /// as named, on one thread, and print the traversal's counts as a line of JSON (what
+    /// `clustrace bench cache-misses` runs under the cache simulator).
+    #[arg(long, value_enum)]
+    pub trace_once: Option<TraceOnce>,
 }
 
 /// One mode on one scene.
@@ -719,8 +733,10 @@ fn markdown(report: &BenchReport) -> String {
 
 /// Runs the benchmark.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    if let Some(BenchWhat::Convergence(c)) = &args.what {
-        return convergence::run(c);
+    match &args.what {
+        Some(BenchWhat::Convergence(c)) => return convergence::run(c),
+        Some(BenchWhat::CacheMisses(c)) => return cache_misses::run(c),
+        None => {}
     }
     if args.farm {
         return farm::run(args);
@@ -729,7 +745,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let size = args.size.unwrap_or(if args.quick { 96 } else { 512 });
     let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
     let repeat = args.repeat.unwrap_or(if args.quick { 1 } else { 3 });
-    let layout_rays = if args.quick { 100_000 } else { 1_000_000 };
+    let layout_rays = args
+        .rays
+        .unwrap_or(if args.quick { 100_000 } else { 1_000_000 });
     let settings = RenderSettings {
         width: size,
         height: size,
@@ -783,6 +801,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             continue;
         }
         let scene = make()?;
+        if let Some(what) = args.trace_once {
+            let prepared = Prepared::new(scene);
+            let counts = pool
+                .install(|| layouts::trace_once(&prepared, &settings.cluster, layout_rays, what));
+            println!("{}", serde_json::to_string(&counts)?);
+            continue;
+        }
         // A model without emitters is lit by a white sky (else it would render black, and
         // the dark-scene skip would trace nothing).
         let lit = RenderSettings {
@@ -813,6 +838,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             )
         })?;
         results.push(r);
+    }
+    if args.trace_once.is_some() {
+        return Ok(());
     }
     let report = BenchReport {
         machine: machine(),
