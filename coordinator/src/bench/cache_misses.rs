@@ -41,9 +41,12 @@ pub struct CacheMissArgs {
     /// The rays-only benchmark's quick size: 100 k rays, small scenes.
     #[arg(long)]
     pub quick: bool,
-    /// Depth-1 rays per scene (default 1 M, quick 100 k).
+    /// Paths per scene whose rays are traced (default 1 M, quick 100 k).
     #[arg(long)]
     pub rays: Option<u32>,
+    /// The bounce at which the paths' rays are taken (1: the camera rays' first bounce).
+    #[arg(long, default_value_t = 1)]
+    pub ray_depth: u32,
     /// Simulations at once (default: all cores; each is one thread).
     #[arg(long)]
     pub jobs: Option<usize>,
@@ -86,6 +89,8 @@ pub struct CacheMissReport {
     pub date: String,
     /// `valgrind --version`.
     pub valgrind: String,
+    /// The bounce whose rays were traced (`--ray-depth`).
+    pub ray_depth: u32,
     /// Every simulation, scene by scene, cache size by cache size.
     pub runs: Vec<SimRun>,
 }
@@ -155,6 +160,7 @@ fn simulate(args: &CacheMissArgs, scene: &str, ll_bytes: u64, trace: TraceOnce) 
     if let Some(rays) = args.rays {
         cmd.arg("--rays").arg(rays.to_string());
     }
+    cmd.arg("--ray-depth").arg(args.ray_depth.to_string());
     let start = Instant::now();
     let output = cmd
         .output()
@@ -261,6 +267,7 @@ pub fn run(args: &CacheMissArgs) -> Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         date: super::utc_date(),
         valgrind,
+        ray_depth: args.ray_depth,
         runs,
     };
     write(&args.out, &report)
@@ -280,14 +287,14 @@ fn write(out: &Path, report: &CacheMissReport) -> Result<()> {
 fn markdown(report: &CacheMissReport) -> String {
     let mut md = format!(
         "# Cache misses per ray (cachegrind)\n\nMachine: {}. Date: {}. {}.\n\nCommand: `{}`\n\n\
-         Depth-1 rays of the rays-only benchmark, one thread. Per ray, each run less the run \
+         Rays of depth {} of the rays-only benchmark, one thread. Per ray, each run less the run \
          that prepares the same rays and traces none: instructions, data reads and writes \
          missing the simulated first-level cache (32 KiB, 8-way) and missing the last-level \
          cache (16-way), and the traversal's own node fetches and tests. Last column: \
          last-level misses of per-ray traversal in pixel order over this order's.\n\n\
          | scene | LL MiB | traced | rays | instructions/ray | L1 misses/ray | LL misses/ray | node fetches/ray | node tests/ray | LL misses, pixel order / this |\n\
          |---|---:|---|---:|---:|---:|---:|---:|---:|---:|\n",
-        report.machine, report.date, report.valgrind, report.command
+        report.machine, report.date, report.valgrind, report.command, report.ray_depth
     );
     let find = |scene: &str, ll: u64, trace: TraceOnce| {
         report

@@ -477,8 +477,10 @@ fn eight_wide_rounds(
 
 /// What to do besides the renders' comparisons, from the command line.
 pub struct Options {
-    /// Depth-1 rays to trace.
+    /// Rays to trace, of the paths reaching `depth`.
     pub rays: u32,
+    /// The bounce the rays are made at (1: the camera rays' first bounce).
+    pub depth: u32,
     /// The directory to dump the rays and hits into, for the Embree comparison.
     pub dump: Option<std::path::PathBuf>,
     /// Hand-off thresholds to sweep.
@@ -601,9 +603,10 @@ fn each_cluster(
     }
 }
 
-/// Camera rays through pseudo-random pixels, then a cosine-distributed direction from each
-/// hit: the rays of depth 1, each with the Morton code of its pixel (its place in tile order).
-fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<(Ray, u64)> {
+/// Camera rays through pseudo-random pixels, then `depth` cosine-distributed bounces from
+/// each hit: the rays of that depth of the paths that reach it (1: the first bounce), each
+/// with the Morton code of its pixel (its place in tile order).
+fn bounce_rays(prepared: &Prepared, count: u32, depth: u32) -> Vec<(Ray, u64)> {
     let scene = &prepared.scene;
     let desc = scene
         .cameras
@@ -616,19 +619,23 @@ fn bounce_rays(prepared: &Prepared, count: u32) -> Vec<(Ray, u64)> {
         .filter_map(|i| {
             let k = PathKey::new(99, i, 0);
             let (x, y) = (k.uniform(0, 0) * 256.0, k.uniform(0, 1) * 256.0);
-            let ray = camera.ray(x, y);
+            let mut ray = camera.ray(x, y);
             let pixel = cluster::morton3(x as u32, y as u32, 0);
-            let hit = prepared.bvh.closest(&ray, &mut counters);
-            hit.is_hit().then(|| {
+            for bounce in 0..depth.max(1) {
+                let hit = prepared.bvh.closest(&ray, &mut counters);
+                if !hit.is_hit() {
+                    return None;
+                }
                 let hp = scene.hit_point(hit.prim, hit.u, hit.v);
                 let n = if hp.ng.dot(ray.dir) > 0.0 {
                     -hp.ng
                 } else {
                     hp.ng
                 };
-                let d = Frame::from_normal(n).to_world(cosine_hemisphere(k.uniform2(0, 2)));
-                (spawn_ray(hp.p, n, d), pixel)
-            })
+                let d = Frame::from_normal(n).to_world(cosine_hemisphere(k.uniform2(bounce, 2)));
+                ray = spawn_ray(hp.p, n, d);
+            }
+            Some((ray, pixel))
         })
         .collect()
 }
@@ -645,8 +652,9 @@ pub fn compare(
     name: &str,
     options: &Options,
 ) -> Result<LayoutResult> {
-    let (rays, pixels): (Vec<Ray>, Vec<u64>) =
-        bounce_rays(prepared, options.rays).into_iter().unzip();
+    let (rays, pixels): (Vec<Ray>, Vec<u64>) = bounce_rays(prepared, options.rays, options.depth)
+        .into_iter()
+        .unzip();
     let tris = &prepared.scene.positions;
     let obvhs_tris: Vec<obvhs::triangle::Triangle> = tris
         .iter()
@@ -858,15 +866,17 @@ pub struct TraceOnceCounts {
     pub tri_tests: u64,
 }
 
-/// Prepares `count` depth-1 rays of `prepared`'s scene as [`TraceOnce`] says, then traces
-/// them once as `what` names, on this thread.
+/// Prepares the rays of `count` paths at bounce `depth` of `prepared`'s scene as
+/// [`TraceOnce`] says, then traces them once as `what` names, on this thread.
 pub fn trace_once(
     prepared: &Prepared,
     params: &ClusterParams,
     count: u32,
+    depth: u32,
     what: TraceOnce,
 ) -> TraceOnceCounts {
-    let (rays, pixels): (Vec<Ray>, Vec<u64>) = bounce_rays(prepared, count).into_iter().unzip();
+    let (rays, pixels): (Vec<Ray>, Vec<u64>) =
+        bounce_rays(prepared, count, depth).into_iter().unzip();
     let ids: Vec<u32> = (0..rays.len() as u32).collect();
     let (lo, hi) = prepared.bounds;
     let clustering = cluster::cluster(&rays, &ids, lo, hi, params);
@@ -911,7 +921,7 @@ mod tests {
         let prepared =
             Prepared::new(clustrace_common::procedural::cornell_spheres(2000).to_scene());
         let params = ClusterParams::default();
-        let run = |what| trace_once(&prepared, &params, 20_000, what);
+        let run = |what| trace_once(&prepared, &params, 20_000, 1, what);
         let (none, unsorted, pixel, streams) = (
             run(TraceOnce::None),
             run(TraceOnce::Unsorted),
@@ -940,5 +950,31 @@ mod tests {
         );
         // A stream fetches each node once for its cluster's rays.
         assert!(streams.node_fetches < unsorted.node_fetches, "{streams:?}");
+    }
+
+    #[test]
+    fn rays_at_depth_two_start_where_the_same_paths_rays_at_depth_one_end() {
+        let prepared =
+            Prepared::new(clustrace_common::procedural::cornell_spheres(2000).to_scene());
+        let (one, two) = (
+            bounce_rays(&prepared, 3000, 1),
+            bounce_rays(&prepared, 3000, 2),
+        );
+        assert!(
+            two.len() > 1000 && two.len() <= one.len(),
+            "{} {}",
+            two.len(),
+            one.len()
+        );
+        // The paths that reach depth 2 are a subsequence of those reaching depth 1, in order.
+        let mut counters = TraceCounters::default();
+        let mut ends = one.iter().filter_map(|(r, pixel)| {
+            let hit = prepared.bvh.closest(r, &mut counters);
+            hit.is_hit().then(|| (r.origin + r.dir * hit.t, *pixel))
+        });
+        for (r, pixel) in &two {
+            let found = ends.any(|(end, p)| p == *pixel && end.distance(r.origin) < 1e-3);
+            assert!(found, "no depth-1 ray ends where {r:?} starts");
+        }
     }
 }

@@ -106,9 +106,13 @@ pub struct BenchArgs {
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
-    /// Depth-1 rays of the single-thread comparisons (default 1 M, quick 100 k).
+    /// Paths whose rays the single-thread comparisons trace (default 1 M, quick 100 k).
     #[arg(long)]
     pub rays: Option<u32>,
+    /// The bounce at which the single-thread comparisons take those paths' rays (1: the
+    /// camera rays' first bounce; paths that leave the scene before it are dropped).
+    #[arg(long, default_value_t = 1)]
+    pub ray_depth: u32,
     /// Also trace the depth-1 rays' clusters as streams that hand subtrees reached by fewer
     /// than each of these many rays to per-ray traversal (0: never), in three rounds, each
     /// against unsorted per-ray traversal of the same round.
@@ -300,6 +304,8 @@ pub struct BenchReport {
     pub date: String,
     /// Image size, spp, depth.
     pub settings: String,
+    /// The bounce whose rays the single-thread comparisons trace (`--ray-depth`).
+    pub ray_depth: u32,
     /// Per scene.
     pub scenes: Vec<SceneResult>,
 }
@@ -728,7 +734,8 @@ fn markdown(report: &BenchReport) -> String {
             }
         }
     }
-    md
+    // The single-thread tables name their rays by the bounce they were made at.
+    md.replace("depth-1 rays", &format!("depth-{} rays", report.ray_depth))
 }
 
 /// Runs the benchmark.
@@ -803,8 +810,15 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let scene = make()?;
         if let Some(what) = args.trace_once {
             let prepared = Prepared::new(scene);
-            let counts = pool
-                .install(|| layouts::trace_once(&prepared, &settings.cluster, layout_rays, what));
+            let counts = pool.install(|| {
+                layouts::trace_once(
+                    &prepared,
+                    &settings.cluster,
+                    layout_rays,
+                    args.ray_depth,
+                    what,
+                )
+            });
             println!("{}", serde_json::to_string(&counts)?);
             continue;
         }
@@ -830,6 +844,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 &args.modes,
                 &layouts::Options {
                     rays: layout_rays,
+                    depth: args.ray_depth,
                     dump: args.dump_rays.clone(),
                     solo_sweep: args.solo_sweep.clone(),
                     interleave_sweep: args.interleave_sweep.clone(),
@@ -852,6 +867,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             settings.max_paths_in_flight,
             pool.current_num_threads()
         ),
+        ray_depth: args.ray_depth,
         scenes: results,
     };
     std::fs::create_dir_all(&args.out)
