@@ -23,7 +23,7 @@ fn cache_misses_counts_each_order_beyond_the_run_that_traces_nothing() {
     let out = temp_dir("cache-misses");
     let status = Command::new(binary("clustrace"))
         .args(["bench", "cache-misses", "--scenes", "cornell-box"])
-        .args(["--rays", "3000", "--ll-mib", "1", "--out"])
+        .args(["--rays", "3000", "--ll-kib", "1024", "--out"])
         .arg(&out)
         .status()
         .expect("run clustrace");
@@ -51,7 +51,7 @@ fn cache_misses_counts_each_order_beyond_the_run_that_traces_nothing() {
     assert_eq!(count(none, "node_tests"), 0);
     assert_eq!(count(&runs[1], "node_tests"), count(&runs[2], "node_tests"));
     let md = std::fs::read_to_string(out.join("cache-misses.md")).expect("cache-misses.md");
-    assert_eq!(md.matches("| cornell-box | 1 |").count(), 3, "{md}");
+    assert_eq!(md.matches("| cornell-box | 1024 |").count(), 3, "{md}");
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -64,7 +64,7 @@ fn cache_misses_refuses_a_cache_size_it_cannot_simulate_and_writes_nothing() {
             "cache-misses",
             "--scenes",
             "cornell-box",
-            "--ll-mib",
+            "--ll-kib",
             "3",
             "--out",
         ])
@@ -73,7 +73,7 @@ fn cache_misses_refuses_a_cache_size_it_cannot_simulate_and_writes_nothing() {
         .expect("run clustrace");
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("--ll-mib 3"), "{stderr}");
+    assert!(stderr.contains("--ll-kib 3"), "{stderr}");
     assert!(!out.join("cache-misses.json").exists());
     let _ = std::fs::remove_dir_all(&out);
 }

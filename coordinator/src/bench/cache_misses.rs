@@ -35,9 +35,10 @@ pub struct CacheMissArgs {
     /// and spheres-5000k; with --quick spheres-10k and spheres-100k).
     #[arg(long, value_delimiter = ',')]
     pub scenes: Vec<String>,
-    /// Simulated last-level cache sizes, MiB (16-way, 64-byte lines; powers of two).
-    #[arg(long, value_delimiter = ',', default_values_t = [16])]
-    pub ll_mib: Vec<u32>,
+    /// Simulated last-level cache sizes, KiB (16-way, 64-byte lines; powers of two, at
+    /// least 1024 bytes a way): 16384 as on the Zen 2 EPYC; 512 models its second level.
+    #[arg(long, value_delimiter = ',', default_values_t = [16384])]
+    pub ll_kib: Vec<u32>,
     /// The rays-only benchmark's quick size: 100 k rays, small scenes.
     #[arg(long)]
     pub quick: bool,
@@ -206,8 +207,12 @@ pub fn run(args: &CacheMissArgs) -> Result<()> {
             .map(String::from)
             .into()
     };
-    if let Some(bad) = args.ll_mib.iter().find(|m| !m.is_power_of_two()) {
-        bail!("--ll-mib {bad}: the simulated cache size must be a power of two");
+    if let Some(bad) = args
+        .ll_kib
+        .iter()
+        .find(|k| !k.is_power_of_two() || **k < 16)
+    {
+        bail!("--ll-kib {bad}: the simulated cache size must be a power of two of at least 16 KiB");
     }
     let version = Command::new("valgrind")
         .arg("--version")
@@ -222,8 +227,8 @@ pub fn run(args: &CacheMissArgs) -> Result<()> {
     ];
     let mut jobs: Vec<(String, u64, TraceOnce)> = Vec::new();
     for scene in &scenes {
-        for &mib in &args.ll_mib {
-            jobs.extend(traces.map(|t| (scene.clone(), u64::from(mib) << 20, t)));
+        for &kib in &args.ll_kib {
+            jobs.extend(traces.map(|t| (scene.clone(), u64::from(kib) << 10, t)));
         }
     }
     let next = AtomicUsize::new(0);
@@ -241,8 +246,8 @@ pub fn run(args: &CacheMissArgs) -> Result<()> {
                         break;
                     };
                     eprintln!(
-                        "bench: cache-misses: {scene}, LL {} MiB, {trace:?}",
-                        ll >> 20
+                        "bench: cache-misses: {scene}, LL {} KiB, {trace:?}",
+                        ll >> 10
                     );
                     let r = simulate(args, scene, *ll, *trace);
                     if let Ok(run) = &r {
@@ -292,7 +297,7 @@ fn markdown(report: &CacheMissReport) -> String {
          missing the simulated first-level cache (32 KiB, 8-way) and missing the last-level \
          cache (16-way), and the traversal's own node fetches and tests. Last column: \
          last-level misses of per-ray traversal in pixel order over this order's.\n\n\
-         | scene | LL MiB | traced | rays | instructions/ray | L1 misses/ray | LL misses/ray | node fetches/ray | node tests/ray | LL misses, pixel order / this |\n\
+         | scene | LL KiB | traced | rays | instructions/ray | L1 misses/ray | LL misses/ray | node fetches/ray | node tests/ray | LL misses, pixel order / this |\n\
          |---|---:|---|---:|---:|---:|---:|---:|---:|---:|\n",
         report.machine, report.date, report.valgrind, report.command, report.ray_depth
     );
@@ -313,7 +318,7 @@ fn markdown(report: &CacheMissReport) -> String {
         md.push_str(&format!(
             "| {} | {} | {:?} | {} | {:.0} | {:.1} | {:.2} | {:.2} | {:.1} | {:.2}× |\n",
             run.scene,
-            run.ll_bytes >> 20,
+            run.ll_bytes >> 10,
             run.trace,
             run.counts.rays,
             per_ray(run, base, &["Ir"]),
