@@ -46,7 +46,7 @@ pub struct CacheMissArgs {
     #[arg(long)]
     pub rays: Option<u32>,
     /// The bounce at which the paths' rays are taken (1: the camera rays' first bounce).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub ray_depth: u32,
     /// Simulations at once (default: all cores; each is one thread).
     #[arg(long)]

@@ -839,7 +839,8 @@ fn dump_rays(
 }
 
 /// What `clustrace bench --trace-once` traces, after the same preparation every time (the
-/// depth-1 rays, their clustering, and their copies in pixel and cluster order), so that
+/// rays-only benchmark's rays at `--ray-depth`, their clustering, and their copies in pixel
+/// and cluster order), so that
 /// under a cache simulator the difference between a run and the one of [`TraceOnce::None`]
 /// is the trace's own ([`super::cache_misses`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]

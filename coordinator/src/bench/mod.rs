@@ -111,7 +111,7 @@ pub struct BenchArgs {
     pub rays: Option<u32>,
     /// The bounce at which the single-thread comparisons take those paths' rays (1: the
     /// camera rays' first bounce; paths that leave the scene before it are dropped).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub ray_depth: u32,
     /// Also trace the depth-1 rays' clusters as streams that hand subtrees reached by fewer
     /// than each of these many rays to per-ray traversal (0: never), in three rounds, each
@@ -131,7 +131,7 @@ pub struct BenchArgs {
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
     pub farm: bool,
-    /// Instead: per scene, prepare the rays-only benchmark's depth-1 rays, trace them once
+    /// Instead: per scene, prepare the rays-only benchmark's rays (at --ray-depth), trace them once
     /// as named, on one thread, and print the traversal's counts as a line of JSON (what
     /// `clustrace bench cache-misses` runs under the cache simulator).
     #[arg(long, value_enum)]
