@@ -58,32 +58,28 @@ fn cache_misses_counts_each_order_beyond_the_run_that_traces_nothing() {
 #[test]
 fn cache_misses_refuses_a_cache_size_or_depth_it_cannot_simulate_and_writes_nothing() {
     let out = temp_dir("cache-misses-bad");
-    let output = Command::new(binary("clustrace"))
-        .args([
-            "bench",
-            "cache-misses",
-            "--scenes",
-            "cornell-box",
-            "--ll-kib",
-            "3",
-            "--out",
-        ])
-        .arg(&out)
-        .output()
-        .expect("run clustrace");
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("--ll-kib 3"), "{stderr}");
-    assert!(!out.join("cache-misses.json").exists());
-    // A depth before the first bounce is refused too.
-    let output = Command::new(binary("clustrace"))
-        .args(["bench", "cache-misses", "--ray-depth", "0", "--out"])
-        .arg(&out)
-        .output()
-        .expect("run clustrace");
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("--ray-depth"), "{stderr}");
-    assert!(!out.join("cache-misses.json").exists());
+    // Each refused with an error naming the option, and no report written.
+    for (option, value, named) in [
+        ("--ll-kib", "3", "--ll-kib 3"),
+        ("--ray-depth", "0", "--ray-depth"),
+    ] {
+        let output = Command::new(binary("clustrace"))
+            .args([
+                "bench",
+                "cache-misses",
+                "--scenes",
+                "cornell-box",
+                option,
+                value,
+                "--out",
+            ])
+            .arg(&out)
+            .output()
+            .expect("run clustrace");
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains(named), "{stderr}");
+        assert!(!out.join("cache-misses.json").exists());
+    }
     let _ = std::fs::remove_dir_all(&out);
 }
