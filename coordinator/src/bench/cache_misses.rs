@@ -135,6 +135,14 @@ fn parse_cachegrind(text: &str) -> Result<BTreeMap<String, u64>> {
 /// Runs one simulation of this program's `bench --trace-once`.
 fn simulate(args: &CacheMissArgs, scene: &str, ll_bytes: u64, trace: TraceOnce) -> Result<SimRun> {
     let exe = std::env::current_exe().context("cannot find this program's path")?;
+    // Linux names the file of a running program that was replaced (rebuilt) so.
+    if exe.to_string_lossy().ends_with(" (deleted)") {
+        bail!(
+            "{} was replaced while the simulations ran (rebuilt?): run them from a copy of \
+             the program",
+            exe.display()
+        );
+    }
     let out_file = std::env::temp_dir().join(format!(
         "clustrace-cachegrind-{}-{scene}-{ll_bytes}-{trace:?}.out",
         std::process::id()
