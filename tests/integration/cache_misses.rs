@@ -1,8 +1,30 @@
 //! `clustrace bench cache-misses`: the cache simulator's counts of each traversal order.
 
-use std::process::Command;
+use std::path::Path;
+use std::process::{Command, Output};
 
 use clustrace_tests::{binary, temp_dir};
+
+/// `clustrace bench cache-misses ARGS --out OUT`.
+fn cache_misses(args: &[&str], out: &Path) -> Output {
+    Command::new(binary("clustrace"))
+        .args(["bench", "cache-misses"])
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("run clustrace")
+}
+
+/// Runs `args` and checks that they are refused with an error containing `error`, and that
+/// no report was written.
+fn refused(args: &[&str], error: &str, out: &Path) {
+    let output = cache_misses(args, out);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains(error), "{stderr}");
+    assert!(!out.join("cache-misses.json").exists());
+}
 
 fn valgrind_answers() -> bool {
     let ok = Command::new("valgrind")
@@ -21,13 +43,15 @@ fn cache_misses_counts_each_order_beyond_the_run_that_traces_nothing() {
         return;
     }
     let out = temp_dir("cache-misses");
-    let status = Command::new(binary("clustrace"))
-        .args(["bench", "cache-misses", "--scenes", "cornell-box"])
-        .args(["--rays", "3000", "--ll-kib", "1024", "--out"])
-        .arg(&out)
-        .status()
-        .expect("run clustrace");
-    assert!(status.success());
+    let scene = [
+        "--scenes",
+        "cornell-box",
+        "--rays",
+        "3000",
+        "--ll-kib",
+        "1024",
+    ];
+    assert!(cache_misses(&scene, &out).status.success());
     let json: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(out.join("cache-misses.json")).expect("cache-misses.json"),
     )
@@ -58,28 +82,30 @@ fn cache_misses_counts_each_order_beyond_the_run_that_traces_nothing() {
 #[test]
 fn cache_misses_refuses_a_cache_size_or_depth_it_cannot_simulate_and_writes_nothing() {
     let out = temp_dir("cache-misses-bad");
-    // Each refused with an error naming the option, and no report written.
-    for (option, value, named) in [
-        ("--ll-kib", "3", "--ll-kib 3"),
-        ("--ray-depth", "0", "--ray-depth"),
-    ] {
-        let output = Command::new(binary("clustrace"))
-            .args([
-                "bench",
-                "cache-misses",
-                "--scenes",
-                "cornell-box",
-                option,
-                value,
-                "--out",
-            ])
-            .arg(&out)
-            .output()
-            .expect("run clustrace");
-        assert!(!output.status.success());
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(stderr.contains(named), "{stderr}");
-        assert!(!out.join("cache-misses.json").exists());
+    // Each refused with an error naming the option.
+    refused(
+        &["--scenes", "cornell-box", "--ll-kib", "3"],
+        "--ll-kib 3",
+        &out,
+    );
+    refused(
+        &["--scenes", "cornell-box", "--ray-depth", "0"],
+        "--ray-depth",
+        &out,
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn cache_misses_refuses_a_scene_name_that_names_no_scene() {
+    if !valgrind_answers() {
+        return;
     }
+    let out = temp_dir("cache-misses-nosuch");
+    refused(
+        &["--scenes", "no-such-scene"],
+        "no-such-scene names 0 scenes",
+        &out,
+    );
     let _ = std::fs::remove_dir_all(&out);
 }

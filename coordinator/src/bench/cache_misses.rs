@@ -189,11 +189,16 @@ fn simulate(args: &CacheMissArgs, scene: &str, ll_bytes: u64, trace: TraceOnce) 
     }
     let text = text.with_context(|| format!("cannot read {}", out_file.display()))?;
     let stdout = String::from_utf8_lossy(&output.stdout);
-    let line = stdout
-        .lines()
-        .rev()
-        .find(|l| l.starts_with('{'))
-        .with_context(|| format!("{scene}: no counts in the output (is {scene} a scene name?)"))?;
+    // One line of counts per scene whose name contains `scene`: the simulator's totals are
+    // one scene's only if exactly one did.
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with('{')).collect();
+    let [line] = lines[..] else {
+        bail!(
+            "{scene} names {} scenes, not one (the names of `clustrace bench`: cornell-box, \
+             spheres-10k, spheres-1000k, …)",
+            lines.len()
+        );
+    };
     Ok(SimRun {
         scene: scene.into(),
         ll_bytes,
