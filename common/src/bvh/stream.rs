@@ -9,9 +9,10 @@
 //! At a node each live ray is tested against the node's four child boxes at once (two rays
 //! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
 //! list of its rays. Children are visited nearer-first along the cluster's mean direction.
-//! The lists live in one arena: a stack entry names its child's list, the lists of one
-//! node's children are appended farthest first, and popping an entry truncates the arena to
-//! that list's end (everything beyond belongs to finished subtrees).
+//! The lists live in one arena: a stack entry names its child's list, and the lists of one
+//! node's children are appended farthest first, after the node's own list. The entry popped
+//! next is always the last list written, so a node's children's lists start at its own
+//! list's end (everything beyond belongs to finished subtrees, and is overwritten).
 //!
 //! Two rules keep a stream from doing more work than per-ray traversal:
 //! - Each list entry keeps the ray's entry distance into the child, and a ray whose best hit
@@ -79,6 +80,18 @@ pub struct StreamScratch {
     /// The eight-lane token, when this CPU has AVX2.
     #[cfg(target_arch = "x86_64")]
     simd: Option<V3>,
+}
+
+/// Makes `v` at least `n` long, writing `fill` only into entries it adds. The stream's
+/// buffers keep what earlier nodes wrote beyond the part in use; each filter writes every
+/// mask of its list and each child list every entry it keeps, so that stale part is never
+/// read. Zero-filling them at every node (`Vec::resize`) was 5 % of a stream's instructions
+/// (`memset`, `clustrace bench cache-misses` and `cg_annotate`).
+#[inline(always)]
+fn at_least<T: Clone>(v: &mut Vec<T>, n: usize, fill: T) {
+    if v.len() < n {
+        v.resize(n, fill);
+    }
 }
 
 /// The ray of arena entry `k` if it may still hit something in the entry's subtree: it
@@ -207,10 +220,8 @@ impl StreamScratch {
     ) -> u32 {
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = self.simd.filter(|_| self.pair_filter) {
-            self.masks.clear();
-            self.masks.resize(list.len(), 0);
-            self.nears.four.clear();
-            self.nears.four.resize(list.len(), [0.0; 4]);
+            at_least(&mut self.masks, list.len(), 0);
+            at_least(&mut self.nears.four, list.len(), [0.0; 4]);
             return simd.vectorize(|| self.filter_pairs(simd, node, list, counters));
         }
         self.filter_each(bvh, node, list, counters)
@@ -229,13 +240,12 @@ impl StreamScratch {
         counters: &mut TraceCounters,
     ) -> u32 {
         let tests = u64::from(T::valid(node).count_ones());
-        self.masks.clear();
-        self.masks.resize(list.len(), 0);
+        at_least(&mut self.masks, list.len(), 0);
         let nears = T::nears_mut(&mut self.nears);
-        nears.clear();
-        nears.resize(list.len(), [0.0; N]);
+        at_least(nears, list.len(), [0.0; N]);
         let mut entered = 0;
         for (j, k) in list.enumerate() {
+            self.masks[j] = 0;
             if let Some(i) = live(&self.arena, &self.best, k) {
                 counters.node_tests += tests;
                 let (mask, near) = tree.enter(&self.prepared[i], node, self.best[i].t);
@@ -280,6 +290,7 @@ impl StreamScratch {
         let mut waiting = None;
         for (j, k) in list.enumerate() {
             let Some(i) = self.live(k) else {
+                self.masks[j] = 0;
                 continue;
             };
             counters.node_tests += tests;
@@ -401,7 +412,6 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
     s.stack.push((0, 0, 0, n as u32));
     while let Some((child, count, start, len)) = s.stack.pop() {
         let (start, len) = (start as usize, len as usize);
-        s.arena.truncate(start + len);
         if count > 0 {
             for k in start..start + len {
                 let Some(i) = s.live(k) else {
@@ -454,7 +464,7 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
         // the list's end, which moves on only for a ray that entered the child (which
         // ray enters is close to a coin toss, so a branch would often be mispredicted).
         let end = start + len;
-        s.arena.resize(end + m * len + 1, (0, 0.0));
+        at_least(&mut s.arena, end + m * len + 1, (0, 0.0));
         let (parent, lists) = s.arena.split_at_mut(end);
         let parent = &parent[start..];
         let mut pos = 0;
@@ -472,7 +482,6 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
                 (pos - list_start) as u32,
             ));
         }
-        s.arena.truncate(end + pos);
     }
     advance(tree, s, counters, any_hit, false);
 }
