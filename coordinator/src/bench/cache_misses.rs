@@ -23,6 +23,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
+use super::RaySource;
 use super::layouts::{TraceOnce, TraceOnceCounts};
 
 /// Options of `clustrace bench cache-misses`.
@@ -39,21 +40,13 @@ pub struct CacheMissArgs {
     /// least 1024 bytes a way): 16384 as on the Zen 2 EPYC; 512 models its second level.
     #[arg(long, value_delimiter = ',', default_values_t = [16384])]
     pub ll_kib: Vec<u32>,
-    /// The rays-only benchmark's quick size: 100 k rays, small scenes.
-    #[arg(long)]
-    pub quick: bool,
-    /// Paths per scene whose rays are traced (default 1 M, quick 100 k).
-    #[arg(long)]
-    pub rays: Option<u32>,
-    /// The bounce at which the paths' rays are taken (1: the camera rays' first bounce).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
-    pub ray_depth: u32,
+    /// The scenes' sizes and the rays traced, as in `clustrace bench` (`--quick`: the
+    /// small scenes and 100 k rays).
+    #[command(flatten)]
+    pub source: RaySource,
     /// Simulations at once (default: all cores; each is one thread).
     #[arg(long)]
     pub jobs: Option<usize>,
-    /// Where the shared sample models are (for the real model, metal-rough-spheres).
-    #[arg(long, default_value = "../shared/scenes")]
-    pub shared: PathBuf,
 }
 
 /// The simulated first-level data (and instruction) cache: 32 KiB, 8-way, 64-byte lines, as
@@ -161,15 +154,7 @@ fn simulate(args: &CacheMissArgs, scene: &str, ll_bytes: u64, trace: TraceOnce) 
         .arg(&exe)
         .args(["bench", "--threads", "1", "--only", scene, "--trace-once"])
         .arg(&trace_name)
-        .arg("--shared")
-        .arg(&args.shared);
-    if args.quick {
-        cmd.arg("--quick");
-    }
-    if let Some(rays) = args.rays {
-        cmd.arg("--rays").arg(rays.to_string());
-    }
-    cmd.arg("--ray-depth").arg(args.ray_depth.to_string());
+        .args(args.source.to_args());
     let start = Instant::now();
     let output = cmd
         .output()
@@ -213,7 +198,7 @@ fn simulate(args: &CacheMissArgs, scene: &str, ll_bytes: u64, trace: TraceOnce) 
 pub fn run(args: &CacheMissArgs) -> Result<()> {
     let scenes: Vec<String> = if !args.scenes.is_empty() {
         args.scenes.clone()
-    } else if args.quick {
+    } else if args.source.quick {
         vec!["spheres-10k".into(), "spheres-100k".into()]
     } else {
         ["spheres-10k", "spheres-1000k", "spheres-5000k"]
@@ -285,7 +270,7 @@ pub fn run(args: &CacheMissArgs) -> Result<()> {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         date: super::utc_date(),
         valgrind,
-        ray_depth: args.ray_depth,
+        ray_depth: args.source.ray_depth,
         runs,
     };
     write(&args.out, &report)

@@ -218,9 +218,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let cores = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let size = args.size.unwrap_or(if args.quick { 64 } else { 256 });
-    let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
-    let repeat = args.repeat.unwrap_or(if args.quick { 1 } else { 3 });
+    let size = args
+        .size
+        .unwrap_or(if args.source.quick { 64 } else { 256 });
+    let spp = args.spp.unwrap_or(if args.source.quick { 2 } else { 4 });
+    let repeat = args.repeat.unwrap_or(if args.source.quick { 1 } else { 3 });
     let settings = RenderSettings {
         width: size,
         height: size,
@@ -229,7 +231,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         cluster: args.cluster.params(),
         ..RenderSettings::default()
     };
-    let spheres = if args.quick { 100_000 } else { 1_000_000 };
+    let spheres = if args.source.quick {
+        100_000
+    } else {
+        1_000_000
+    };
     let scenes: Vec<(String, Box<dyn Fn() -> Scene>)> = vec![
         (
             "cornell-box".into(),

@@ -59,9 +59,9 @@ pub struct BenchArgs {
     /// Another benchmark instead of the tracing one.
     #[command(subcommand)]
     pub what: Option<BenchWhat>,
-    /// Small scenes and images, for CI (a minute or so).
-    #[arg(long)]
-    pub quick: bool,
+    /// The scenes and the single-thread comparisons' rays.
+    #[command(flatten)]
+    pub source: RaySource,
     /// Add the 20 M-triangle scene (about 9 GB resident; a few minutes more).
     #[arg(long)]
     pub huge: bool,
@@ -96,9 +96,6 @@ pub struct BenchArgs {
     /// Only the scenes whose name contains this.
     #[arg(long)]
     pub only: Option<String>,
-    /// Where the shared sample models are (the real model of the benchmark is read there).
-    #[arg(long, default_value = "../shared/scenes")]
-    pub shared: PathBuf,
     /// Write each scene's triangles, depth-1 rays and our hits into this directory, for
     /// `coordinator/scripts/embree_compare.py`.
     #[arg(long)]
@@ -106,13 +103,6 @@ pub struct BenchArgs {
     /// Skip the renders: only the single-thread comparisons on depth-1 rays.
     #[arg(long)]
     pub rays_only: bool,
-    /// Paths whose rays the single-thread comparisons trace (default 1 M, quick 100 k).
-    #[arg(long)]
-    pub rays: Option<u32>,
-    /// The bounce at which the single-thread comparisons take those paths' rays (1: the
-    /// camera rays' first bounce; paths that leave the scene before it are dropped).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
-    pub ray_depth: u32,
     /// Also trace the depth-1 rays' clusters as streams that hand subtrees reached by fewer
     /// than each of these many rays to per-ray traversal (0: never), in three rounds, each
     /// against unsorted per-ray traversal of the same round.
@@ -136,6 +126,42 @@ pub struct BenchArgs {
     /// `clustrace bench cache-misses` runs under the cache simulator).
     #[arg(long, value_enum)]
     pub trace_once: Option<TraceOnce>,
+}
+
+/// Which scenes `clustrace bench` prepares, and which of their rays its single-thread
+/// comparisons trace: the options it shares with `clustrace bench cache-misses`, which
+/// passes them on to the runs it simulates ([`RaySource::to_args`]).
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct RaySource {
+    /// Small scenes and images, for CI (a minute or so).
+    #[arg(long)]
+    pub quick: bool,
+    /// Where the shared sample models are (the real model of the benchmark is read there).
+    #[arg(long, default_value = "../shared/scenes")]
+    pub shared: PathBuf,
+    /// Paths whose rays the single-thread comparisons trace (default 1 M, quick 100 k).
+    #[arg(long)]
+    pub rays: Option<u32>,
+    /// The bounce at which the single-thread comparisons take those paths' rays (1: the
+    /// camera rays' first bounce; paths that leave the scene before it are dropped).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub ray_depth: u32,
+}
+
+impl RaySource {
+    /// These options as the arguments of another `clustrace bench`, which parses them back
+    /// to the same values.
+    pub fn to_args(&self) -> Vec<std::ffi::OsString> {
+        let mut args: Vec<std::ffi::OsString> = vec!["--shared".into(), self.shared.clone().into()];
+        if self.quick {
+            args.push("--quick".into());
+        }
+        if let Some(rays) = self.rays {
+            args.extend(["--rays".into(), rays.to_string().into()]);
+        }
+        args.extend(["--ray-depth".into(), self.ray_depth.to_string().into()]);
+        args
+    }
 }
 
 /// One mode on one scene.
@@ -749,12 +775,16 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         return farm::run(args);
     }
     let pool = crate::cli::thread_pool(args.threads)?;
-    let size = args.size.unwrap_or(if args.quick { 96 } else { 512 });
-    let spp = args.spp.unwrap_or(if args.quick { 2 } else { 4 });
-    let repeat = args.repeat.unwrap_or(if args.quick { 1 } else { 3 });
-    let layout_rays = args
-        .rays
-        .unwrap_or(if args.quick { 100_000 } else { 1_000_000 });
+    let size = args
+        .size
+        .unwrap_or(if args.source.quick { 96 } else { 512 });
+    let spp = args.spp.unwrap_or(if args.source.quick { 2 } else { 4 });
+    let repeat = args.repeat.unwrap_or(if args.source.quick { 1 } else { 3 });
+    let layout_rays = args.source.rays.unwrap_or(if args.source.quick {
+        100_000
+    } else {
+        1_000_000
+    });
     let settings = RenderSettings {
         width: size,
         height: size,
@@ -771,7 +801,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "cornell-box".into(),
         Box::new(|| Ok(procedural::cornell_box().to_scene())),
     )];
-    let sizes: &[usize] = match (args.quick, args.huge) {
+    let sizes: &[usize] = match (args.source.quick, args.huge) {
         (true, _) => &[10_000, 100_000],
         (false, false) => &[10_000, 1_000_000, 5_000_000],
         (false, true) => &[10_000, 1_000_000, 5_000_000, 20_000_000],
@@ -783,13 +813,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         ));
     }
     // The largest real model of the shared scenes, when they are there.
-    let real = args.shared.join(REAL_MODEL);
-    if !args.quick && real.is_file() {
+    let real = args.source.shared.join(REAL_MODEL);
+    if !args.source.quick && real.is_file() {
         scenes.push((
             "metal-rough-spheres".into(),
             Box::new(move || Ok(clustrace_common::gltf_load::load(&real)?.scene)),
         ));
-    } else if !args.quick {
+    } else if !args.source.quick {
         eprintln!(
             "bench: skipped the real model: {} is absent",
             real.display()
@@ -815,7 +845,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     &prepared,
                     &settings.cluster,
                     layout_rays,
-                    args.ray_depth,
+                    args.source.ray_depth,
                     what,
                 )
             });
@@ -844,7 +874,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 &args.modes,
                 &layouts::Options {
                     rays: layout_rays,
-                    depth: args.ray_depth,
+                    depth: args.source.ray_depth,
                     dump: args.dump_rays.clone(),
                     solo_sweep: args.solo_sweep.clone(),
                     interleave_sweep: args.interleave_sweep.clone(),
@@ -867,7 +897,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             settings.max_paths_in_flight,
             pool.current_num_threads()
         ),
-        ray_depth: args.ray_depth,
+        ray_depth: args.source.ray_depth,
         scenes: results,
     };
     std::fs::create_dir_all(&args.out)
@@ -885,6 +915,39 @@ mod tests {
 
     fn names(c: &[Config]) -> Vec<&'static str> {
         c.iter().map(|c| c.0).collect()
+    }
+
+    #[test]
+    fn ray_sources_arguments_parse_back_to_the_same_options() {
+        #[derive(clap::Parser)]
+        struct Command {
+            #[command(flatten)]
+            source: RaySource,
+        }
+        let parse = |argv: Vec<std::ffi::OsString>| {
+            use clap::Parser;
+            Command::try_parse_from(std::iter::once("bench".into()).chain(argv))
+                .expect("valid options")
+                .source
+        };
+        for argv in [
+            vec![],
+            vec!["--quick"],
+            vec![
+                "--rays",
+                "5000",
+                "--ray-depth",
+                "3",
+                "--shared",
+                "models/here",
+            ],
+            vec!["--quick", "--rays", "7"],
+        ] {
+            let source = parse(argv.iter().map(Into::into).collect());
+            assert_eq!(parse(source.to_args()), source, "{argv:?}");
+        }
+        let deep = parse(vec!["--ray-depth".into(), "2".into()]);
+        assert_ne!(deep, parse(vec![]), "the depth is read");
     }
 
     #[test]
