@@ -133,7 +133,7 @@ pub struct BenchArgs {
 /// passes them on to the runs it simulates ([`RaySource::to_args`]).
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct RaySource {
-    /// Small scenes and images, for CI (a minute or so).
+    /// Small scenes, images and ray counts, for CI (`bench --quick` takes a minute or so).
     #[arg(long)]
     pub quick: bool,
     /// Where the shared sample models are (the real model of the benchmark is read there).
