@@ -43,6 +43,9 @@ impl SizeHistogram {
 pub struct RayStats {
     /// Rays traced.
     pub rays: u64,
+    /// Of those, the rays that found something: closest-hit rays that hit a triangle,
+    /// shadow rays found occluded (the same in every mode: the same rays, the same hits).
+    pub found: u64,
     /// Clusters (work units) they were traced in.
     pub clusters: u64,
     /// Sizes of those clusters.
@@ -186,6 +189,7 @@ impl RayStats {
     /// Adds another pass's entry for the same depth and kind.
     pub fn absorb(&mut self, o: RayStats) {
         self.rays += o.rays;
+        self.found += o.found;
         self.clusters += o.clusters;
         self.cluster_sizes.absorb(&o.cluster_sizes);
         self.node_tests += o.node_tests;

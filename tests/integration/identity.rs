@@ -8,6 +8,7 @@ use clustrace_common::procedural;
 use clustrace_common::trace::Traversal;
 use clustrace_coordinator::cluster::{ClusterParams, ClusterPolicy, KeyOrder};
 use clustrace_coordinator::render::{Mode, Prepared, RenderSettings};
+use clustrace_coordinator::stats::RenderStats;
 use clustrace_tests::{render_film, shared_scenes};
 
 /// The bits of the image, and of the AOVs when the film keeps them.
@@ -25,7 +26,15 @@ fn bits(film: &clustrace_common::film::Film) -> Vec<u32> {
     bits
 }
 
-fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
+/// Per depth: (closest rays that hit, shadow rays found occluded).
+fn found(stats: &RenderStats) -> Vec<(u64, u64)> {
+    let depths = stats.depths.iter();
+    depths.map(|d| (d.closest.found, d.shadow.found)).collect()
+}
+
+/// Renders `prepared` in every mode and configuration, asserting each the same bits as
+/// classic mode's, and the same hits and occlusions per depth; returns classic's stats.
+fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) -> RenderStats {
     let reference = render_film(
         prepared,
         &RenderSettings {
@@ -38,6 +47,11 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
     assert!(
         reference.0.pixels().iter().any(|p| p[0] > 0.0),
         "the reference image is black: the test would prove nothing"
+    );
+    let reference_found = found(&reference.1);
+    assert!(
+        reference_found.iter().any(|&(hit, _)| hit > 0),
+        "classic mode counted no hits"
     );
     let coarse = ClusterParams {
         dir_bins: 4,
@@ -88,6 +102,12 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
             "{mode:?} ({traversal:?}) with {threads} threads, {paths} paths in {passes} passes in flight differs from classic"
         );
         assert!(stats.totals.rays > 0);
+        assert_eq!(
+            found(&stats),
+            reference_found,
+            "{mode:?} ({traversal:?}) with {threads} threads, {paths} paths in {passes} passes: \
+             other hits or occlusions per depth than classic's"
+        );
         if mode == Mode::Clustered {
             let d1 = &stats.depths[1];
             assert!(d1.closest.clusters > 0, "clustered mode traced no clusters");
@@ -98,6 +118,7 @@ fn assert_all_identical(prepared: &Prepared, base: &RenderSettings) {
             );
         }
     }
+    reference.1
 }
 
 #[test]
@@ -110,7 +131,16 @@ fn cornell_box_is_bit_identical_across_modes_threads_and_passes() {
         aovs: true,
         ..RenderSettings::default()
     };
-    assert_all_identical(&prepared, &settings);
+    let stats = assert_all_identical(&prepared, &settings);
+    // The boxes shade the floor: the camera hits' shadow rays are neither all occluded nor
+    // all free, so the counts compared above carry information.
+    let shadow = &stats.depths[0].shadow;
+    assert!(
+        0 < shadow.found && shadow.found < shadow.rays,
+        "{} of {} shadow rays occluded",
+        shadow.found,
+        shadow.rays
+    );
 }
 
 #[test]

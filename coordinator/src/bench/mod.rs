@@ -735,7 +735,8 @@ fn markdown(report: &BenchReport) -> String {
             |m| m.paired_both.as_ref(),
         );
     }
-    md.push_str("\nPer depth, closest-hit rays: unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    md.push_str("\nPer depth, closest-hit rays, with the shadow rays their hits sent (hits and occlusions are the same in every mode): unsorted wavefront (per ray) against clustered-stream:\n\n| scene | depth | rays | of which hit | shadow rays | of which occluded | node tests/ray wavefront | node tests/ray stream | node fetches/ray stream | tris/ray stream | trace Mrays/s wavefront | trace Mrays/s stream | clusters | mean cluster size | histogram (2^i..2^(i+1)) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    let share = |part: u64, all: u64| format!("{:.1} %", 100.0 * part as f64 / all.max(1) as f64);
     for s in &report.scenes {
         let wf = s.modes.iter().find(|m| m.mode == "wavefront");
         let cl = s.modes.iter().find(|m| m.mode == "clustered-stream");
@@ -743,10 +744,13 @@ fn markdown(report: &BenchReport) -> String {
             for (w, c) in wf.stats.depths.iter().zip(&cl.stats.depths) {
                 let mean = c.closest.rays as f64 / c.closest.clusters.max(1) as f64;
                 md.push_str(&format!(
-                    "| {} | {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {:.1} | {:?} |\n",
+                    "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2} | {:.1} | {:.2} | {:.2} | {} | {:.1} | {:?} |\n",
                     s.scene,
                     c.depth,
                     c.closest.rays,
+                    share(c.closest.found, c.closest.rays),
+                    c.shadow.rays,
+                    share(c.shadow.found, c.shadow.rays),
                     w.node_tests_per_ray,
                     c.node_tests_per_ray,
                     c.node_fetches_per_ray,

@@ -20,6 +20,8 @@ type DepthCounters = Vec<(TraceCounters, TraceCounters)>;
 #[derive(Default)]
 struct ChunkCounters {
     depths: DepthCounters,
+    /// (closest rays that hit, shadow rays occluded) per depth.
+    found: Vec<(u64, u64)>,
     work: ShadeWork,
 }
 
@@ -47,10 +49,14 @@ pub fn render_pass(
     let mut n_depths = 0;
     for thread in &counters {
         stats.totals.work.add(&thread.work);
-        for (depth, (closest, shadow)) in thread.depths.iter().enumerate() {
+        for (depth, ((closest, shadow), found)) in
+            thread.depths.iter().zip(&thread.found).enumerate()
+        {
             let d = stats.depth(depth as u32);
             d.closest.add_trace(closest, &[]);
             d.shadow.add_trace(shadow, &[]);
+            d.closest.found += found.0;
+            d.shadow.found += found.1;
             n_depths = n_depths.max(depth + 1);
         }
     }
@@ -65,18 +71,22 @@ pub fn render_pass(
 
 fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, chunk: &mut ChunkCounters) -> PathSample {
     let (mut state, mut ray) = ctx.numbered_path(p);
-    let counters = &mut chunk.depths;
+    let (counters, found) = (&mut chunk.depths, &mut chunk.found);
     loop {
         let depth = state.depth as usize;
         if counters.len() <= depth {
             counters.resize(depth + 1, Default::default());
+            found.resize(depth + 1, Default::default());
         }
         let hit = bvh.closest(&ray, &mut counters[depth].0);
+        found[depth].0 += u64::from(hit.is_hit());
         let result = ctx.shade(&mut state, &ray, &hit);
-        if let Some((shadow_ray, contribution)) = result.shadow
-            && !bvh.occluded(&shadow_ray, &mut counters[depth].1)
-        {
-            state.radiance += contribution;
+        if let Some((shadow_ray, contribution)) = result.shadow {
+            if bvh.occluded(&shadow_ray, &mut counters[depth].1) {
+                found[depth].1 += 1;
+            } else {
+                state.radiance += contribution;
+            }
         }
         match result.next {
             Some(next) => ray = next,

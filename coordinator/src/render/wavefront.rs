@@ -111,11 +111,13 @@ fn order_stage(
 }
 
 /// Scatters one set's results (in trace order) back by ray id into `out`, recording its
-/// cost; returns the bytes of its order, sort pairs and sorted results.
+/// cost and how many found something (`found`: a hit, an occlusion); returns the bytes of
+/// its order, sort pairs and sorted results.
 fn finish_stage<T: Copy>(
     clustering: &Clustering,
     sorted: &[T],
     out: &mut [T],
+    found: impl Fn(&T) -> bool,
     cost: &SetCost,
     stats: &mut RayStats,
 ) -> usize {
@@ -124,6 +126,7 @@ fn finish_stage<T: Copy>(
         out[id as usize] = *r;
     }
     stats.traverse_s += cost.seconds + t.elapsed().as_secs_f64();
+    stats.found += sorted.iter().filter(|r| found(r)).count() as u64;
     stats.add_trace(&cost.counters, &clustering.clusters);
     clustering.order.capacity() * 4
         + clustering.order.len() * (12 + 16)
@@ -222,7 +225,14 @@ pub fn render_pass(
         let mut stage_bytes = 0;
         if !active.is_empty() {
             let d = &mut stats.depth(depth).closest;
-            stage_bytes += finish_stage(&closest, &sorted_hits, &mut hits, &closest_cost, d);
+            stage_bytes += finish_stage(
+                &closest,
+                &sorted_hits,
+                &mut hits,
+                Hit::is_hit,
+                &closest_cost,
+                d,
+            );
             // A farm batch's time split is counted with its closest rays.
             if let Some(split) = &split {
                 d.remote.get_or_insert_default().add(split);
@@ -233,8 +243,14 @@ pub fn render_pass(
         if let Some(previous) = depth.checked_sub(1) {
             if !shadow_ids.is_empty() {
                 let d = &mut stats.depth(previous).shadow;
-                stage_bytes +=
-                    finish_stage(&shadows, &sorted_occluded, &mut occluded, &shadow_cost, d);
+                stage_bytes += finish_stage(
+                    &shadows,
+                    &sorted_occluded,
+                    &mut occluded,
+                    |&o| o,
+                    &shadow_cost,
+                    d,
+                );
                 if active.is_empty()
                     && let Some(split) = &split
                 {
