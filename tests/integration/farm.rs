@@ -284,10 +284,35 @@ const ENDLESS: &[&str] = &[
     "2304",
 ];
 
+/// Per depth: (closest rays that hit, shadow rays found occluded), from `--stats-json`.
+fn found_per_depth(all: &serde_json::Value) -> Vec<(u64, u64)> {
+    let found = |d: &serde_json::Value, kind: &str| d[kind]["found"].as_u64().expect("found");
+    let depths = all["depths"].as_array().expect("depths");
+    depths
+        .iter()
+        .map(|d| (found(d, "closest"), found(d, "shadow")))
+        .collect()
+}
+
 #[test]
 fn one_two_and_three_local_workers_render_the_in_process_image() {
     let dir = Dir::new("local");
     let want = reference(&dir, SMALL);
+    let in_process = dir.path("in-process.json");
+    let status = render_cmd(
+        &dir.path("in-process.exr"),
+        SMALL,
+        &["--stats-json", in_process.to_str().expect("utf-8 path")],
+    )
+    .stderr(Stdio::null())
+    .status()
+    .expect("render");
+    assert!(status.success());
+    let want_found = found_per_depth(&all_stats(&in_process));
+    assert!(
+        want_found.iter().any(|&(_, occluded)| occluded > 0),
+        "{want_found:?}"
+    );
     for n in ["1", "2", "3"] {
         let (mut p, out, stats) = local_farm(
             &dir,
@@ -296,6 +321,11 @@ fn one_two_and_three_local_workers_render_the_in_process_image() {
             &["--workers", n, "--worker-threads", "1"],
         );
         assert_same_image(&mut p, &out, &want);
+        assert_eq!(
+            found_per_depth(&all_stats(&stats)),
+            want_found,
+            "{n} workers: other hits or occlusions per depth than in process"
+        );
         let farm = farm_stats(&stats);
         let workers = farm["workers"].as_array().expect("workers");
         assert_eq!(workers.len().to_string(), n, "{farm}");
