@@ -121,9 +121,9 @@ pub struct BenchArgs {
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
     pub farm: bool,
-    /// Instead: per scene, prepare the rays-only benchmark's rays (at --ray-depth), trace them once
-    /// as named, on one thread, and print the traversal's counts as a line of JSON (what
-    /// `clustrace bench cache-misses` runs under the cache simulator).
+    /// Instead: per scene, prepare the rays-only benchmark's rays (at --ray-depth), trace
+    /// them once as named, on one thread, and print the traversal's counts as a line of JSON
+    /// (what `clustrace bench cache-misses` runs under the cache simulator).
     #[arg(long, value_enum)]
     pub trace_once: Option<TraceOnce>,
 }
@@ -149,6 +149,13 @@ pub struct RaySource {
 }
 
 impl RaySource {
+    /// The paths whose rays the single-thread comparisons trace: `--rays`, or 1 M (100 k
+    /// with `--quick`).
+    pub fn paths(&self) -> u32 {
+        let default = if self.quick { 100_000 } else { 1_000_000 };
+        self.rays.unwrap_or(default)
+    }
+
     /// These options as the arguments of another `clustrace bench`, which parses them back
     /// to the same values.
     pub fn to_args(&self) -> Vec<std::ffi::OsString> {
@@ -784,11 +791,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .unwrap_or(if args.source.quick { 96 } else { 512 });
     let spp = args.spp.unwrap_or(if args.source.quick { 2 } else { 4 });
     let repeat = args.repeat.unwrap_or(if args.source.quick { 1 } else { 3 });
-    let layout_rays = args.source.rays.unwrap_or(if args.source.quick {
-        100_000
-    } else {
-        1_000_000
-    });
+    let layout_rays = args.source.paths();
     let settings = RenderSettings {
         width: size,
         height: size,
