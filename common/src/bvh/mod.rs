@@ -103,6 +103,20 @@ impl NodeStack {
         }
     }
 
+    /// Pushes the first `count` of `entries` (`count` at most three), in order. While the
+    /// fixed part has room it writes all three and counts only `count`, so that no branch
+    /// depends on `count`.
+    #[inline(always)]
+    fn push_first(&mut self, entries: [(u32, u16, f32); 3], count: usize) {
+        debug_assert!(count <= 3);
+        if self.spill.is_empty() && self.len + 3 <= self.small.len() {
+            self.small[self.len..self.len + 3].copy_from_slice(&entries);
+            self.len += count;
+        } else {
+            entries[..count].iter().for_each(|&e| self.push(e));
+        }
+    }
+
     fn clear(&mut self) {
         self.len = 0;
         self.spill.clear();
@@ -406,6 +420,16 @@ fn step<const N: usize, T: Tree<N>>(
         let (mask, nears) = tree.enter(pr, node, best.t);
         if mask != 0 {
             let (children, counts) = T::lanes(node);
+            if let Ok(nears4) = <[f32; 4]>::try_from(&nears[..]) {
+                // Four lanes: pushed farthest first without a branch on the order.
+                let (far, n) = wide::far_to_near4(mask, nears4);
+                let entry = |lane: usize| (children[lane], counts[lane], nears[lane]);
+                d.stack
+                    .push_first([entry(far[0]), entry(far[1]), entry(far[2])], n - 1);
+                d.current = (children[far[n - 1]], counts[far[n - 1]]);
+                tree.prefetch(d.current);
+                return true;
+            }
             let (order, n) = wide::lanes_by(mask, nears);
             for &lane in order[1..n].iter().rev() {
                 d.stack.push((children[lane], counts[lane], nears[lane]));

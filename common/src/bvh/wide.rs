@@ -142,6 +142,39 @@ pub(super) fn lanes_by<const N: usize>(mut mask: u32, key: [f32; N]) -> ([usize;
     (order, n)
 }
 
+/// The lanes set in `mask` in the reverse of [`lanes_by`]'s order (farthest first; of equal
+/// keys the higher lane first), in the first of the four places, and how many there are;
+/// the other places hold lanes not in `mask`. A sorting network of five compare-exchanges
+/// on (key, lane) packed into integers, so no branch depends on the keys: the insertion sort
+/// of [`lanes_by`] mispredicts about as often as the order of a ray's children changes.
+///
+/// The keys must be entry distances: never negative, never NaN, so that their bits order
+/// them as numbers. The node test makes them so (its entry distance starts at `+0` and only
+/// grows, through `maxps`, which keeps `+0` against `-0` and drops a NaN).
+#[inline(always)]
+pub(super) fn far_to_near4(mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
+    // Bit 34 marks a lane in `mask`, so every such lane sorts before every other.
+    let packed = |lane: usize| {
+        let k = key[lane];
+        debug_assert!(
+            mask >> lane & 1 == 0 || k.is_sign_positive() && !k.is_nan(),
+            "{k}"
+        );
+        let on = 0u64.wrapping_sub(u64::from(mask >> lane & 1));
+        on & (1 << 34 | u64::from(k.to_bits()) << 2 | lane as u64)
+    };
+    let mut k = [packed(0), packed(1), packed(2), packed(3)];
+    for (a, b) in [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)] {
+        let (x, y) = (k[a], k[b]);
+        k[a] = x.max(y);
+        k[b] = x.min(y);
+    }
+    (
+        k.map(|p| (p & 3) as usize),
+        (mask & 0xf).count_ones() as usize,
+    )
+}
+
 /// `x < y ? x : y`, lane by lane: `y` where either is NaN, `x` where they are equal (so
 /// `-0` against `+0` keeps `x`'s sign). That is the select of a less-than comparison, the
 /// form the node test was written in; on x86_64 it is glam's `min`, one `minps` (whose
@@ -224,6 +257,27 @@ impl PreparedRay {
 mod tests {
     use super::*;
     use crate::rng::PathKey;
+
+    /// Every mask of four lanes, with keys drawn from few values (so that ties and zeros are
+    /// common) and from the whole range: the network gives the insertion sort's order,
+    /// reversed.
+    #[test]
+    fn far_to_near_is_the_insertion_sorts_order_reversed() {
+        for i in 0..20_000u32 {
+            let k = PathKey::new(23, i, 0);
+            let key: [f32; 4] = std::array::from_fn(|lane| match i % 3 {
+                0 => (k.uniform(0, lane as u32) * 3.0).floor(),
+                1 => k.uniform(0, lane as u32) * 1e-38,
+                _ => (k.uniform(0, lane as u32) * 40.0).exp2() - 1.0,
+            });
+            let mask = i % 16;
+            let (order, n) = lanes_by(mask, key);
+            let (far, m) = far_to_near4(mask, key);
+            assert_eq!(m, n, "mask {mask:04b}");
+            let near_first: Vec<usize> = far[..m].iter().rev().copied().collect();
+            assert_eq!(near_first, order[..n], "mask {mask:04b} keys {key:?}");
+        }
+    }
 
     /// The one-box test the four-wide one replaced, kept as the reference.
     fn enter_one(ray: &Ray, min: Vec3, max: Vec3, t_max: f32) -> Option<f32> {
