@@ -115,11 +115,12 @@ pub struct EightWideRound {
 /// ratios that matter are those within a round, measured back to back).
 ///
 /// - Hot caches: each ray traced twice in a row, and the second trace timed, so every node
-///   and triangle it needs is in L1. That is per-ray
-///   traversal with no cache misses at all: a traversal that makes as many node tests
-///   (streams make slightly more) can only beat per-ray traversal by what it saves in misses.
-///   The same for each cluster's stream (whose working set, about a megabyte, is then in L2
-///   or L3, not all in L1).
+///   and triangle it needs is in L1. The second trace also takes every branch the way the
+///   first took it a moment before, which the branch predictor has learnt: so this is
+///   per-ray traversal with neither cache misses nor mispredicted branches, not a bound on
+///   what misses alone cost (the groups of [`HOT_GROUP`] rays, traced again in the reverse
+///   order, tell the two apart). The same for each cluster's stream (whose working set,
+///   about a megabyte, is then in L2 or L3, not all in L1).
 /// - Endpoint order: the rays sorted by the Morton code of their own closest hit point
 ///   (misses last, by direction), which a key computed before tracing can only approximate:
 ///   rays that end in the same leaf are traced one after another, so the bottom levels a ray
@@ -144,6 +145,15 @@ pub struct BoundsRound {
     pub pixel_interleaved: f64,
     /// Per ray, [`INTERLEAVE`] at once, the rays in endpoint order.
     pub endpoint_interleaved: f64,
+    /// Per ray, [`INTERLEAVE`] at once, in pixel order, by groups of [`HOT_GROUP`] rays:
+    /// each group's first trace...
+    pub pixel_grouped_first: f64,
+    /// ... its second, right after, in the same order: its nodes and triangles are in the
+    /// nearer caches, and every branch takes the way it took a moment ago...
+    pub pixel_grouped_again: f64,
+    /// ... and its third, in the reverse order: the same caches, but the branches in
+    /// another sequence.
+    pub pixel_grouped_reversed: f64,
     /// The clustering's streams.
     pub cold_stream: f64,
     /// The clustering's streams, the second of two traces of each cluster.
@@ -156,6 +166,11 @@ pub struct BoundsRound {
     /// Node fetches per ray of those streams.
     pub endpoint_stream_node_fetches_per_ray: f64,
 }
+
+/// The rays per group of [`BoundsRound::pixel_grouped_again`]: four descents for each of the
+/// [`INTERLEAVE`] slots, so that the slots' set-up is shared by enough rays and a group's
+/// nodes (on 5 M triangles about 32 · 15 · 128 bytes) fit the second-level cache.
+pub const HOT_GROUP: usize = 4 * INTERLEAVE;
 
 /// The rays in ascending order of `keys` (one per ray).
 fn in_key_order(rays: &[Ray], keys: impl Iterator<Item = u64>) -> Vec<Ray> {
@@ -237,6 +252,18 @@ fn bounds(
             interleaved(&by_pixel),
             interleaved(&by_end),
         );
+        // One timing per group, not per ray.
+        let group_clock = clock / HOT_GROUP as f64;
+        let mut grouped = [-group_clock; 3];
+        let reversed: Vec<u32> = (0..HOT_GROUP as u32).rev().collect();
+        for group in by_pixel.chunks(HOT_GROUP) {
+            let out = &mut out[..group.len()];
+            let backwards = &reversed[HOT_GROUP - group.len()..];
+            for (sum, ids) in grouped.iter_mut().zip([&seq[..], &seq[..], backwards]) {
+                let ids = &ids[..group.len()];
+                *sum += time(&mut || bvh.closest_interleaved(group, ids, out, &mut c, INTERLEAVE));
+            }
+        }
         let mut fetches = TraceCounters::default();
         let endpoint_stream = time(&mut || {
             for (ids, out) in seq.chunks(cluster_size).zip(out.chunks_mut(cluster_size)) {
@@ -261,6 +288,9 @@ fn bounds(
             unsorted_interleaved: rate(unsorted_interleaved),
             pixel_interleaved: rate(pixel_interleaved),
             endpoint_interleaved: rate(endpoint_interleaved),
+            pixel_grouped_first: rate(grouped[0]),
+            pixel_grouped_again: rate(grouped[1]),
+            pixel_grouped_reversed: rate(grouped[2]),
             cold_stream: rate(cold_stream),
             hot_stream: rate(hot_stream),
             portable_stream: rate(portable_stream),
