@@ -144,7 +144,7 @@ pub(super) fn lanes_by<const N: usize>(mut mask: u32, key: [f32; N]) -> ([usize;
 
 /// The lanes set in `mask` in the reverse of [`lanes_by`]'s order (farthest first; of equal
 /// keys the higher lane first), in the first of the four places, and how many there are;
-/// the other places hold lanes not in `mask`. A sorting network of five compare-exchanges
+/// the other places say lane 0 and mean nothing. A sorting network of five compare-exchanges
 /// on (key, lane) packed into integers, so no branch depends on the keys: the insertion sort
 /// of [`lanes_by`] mispredicts about as often as the order of a ray's children changes.
 ///
