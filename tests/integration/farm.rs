@@ -147,10 +147,12 @@ fn render_cmd(out: &Path, image: &[&str], extra: &[&str]) -> Command {
     c
 }
 
-/// Renders in process (the reference).
+/// Renders in process (the reference), its statistics in `reference.json` beside it.
 fn reference(dir: &Dir, image: &[&str]) -> Vec<u8> {
     let out = dir.path("reference.exr");
-    let status = render_cmd(&out, image, &["--threads", "2"])
+    let stats = dir.path("reference.json");
+    let stats = stats.to_str().expect("utf-8 path");
+    let status = render_cmd(&out, image, &["--threads", "2", "--stats-json", stats])
         .stderr(Stdio::null())
         .status()
         .expect("render");
@@ -298,17 +300,7 @@ fn found_per_depth(all: &serde_json::Value) -> Vec<(u64, u64)> {
 fn one_two_and_three_local_workers_render_the_in_process_image() {
     let dir = Dir::new("local");
     let want = reference(&dir, SMALL);
-    let in_process = dir.path("in-process.json");
-    let status = render_cmd(
-        &dir.path("in-process.exr"),
-        SMALL,
-        &["--stats-json", in_process.to_str().expect("utf-8 path")],
-    )
-    .stderr(Stdio::null())
-    .status()
-    .expect("render");
-    assert!(status.success());
-    let want_found = found_per_depth(&all_stats(&in_process));
+    let want_found = found_per_depth(&all_stats(&dir.path("reference.json")));
     assert!(
         want_found.iter().any(|&(_, occluded)| occluded > 0),
         "{want_found:?}"
