@@ -2,8 +2,12 @@
 //! Benthin and Wald (JCGT 2013). A ray through a shared edge or vertex hits at least one of
 //! the triangles that share it, whatever their order; a result depends only on the ray and
 //! the triangle, never on the traversal that asked, so every traversal finds the same hit.
+//!
+//! Traversal tests a leaf's triangles four at a time ([`ShearedRay::intersect4`], glam's
+//! `Vec4`, SSE2 on x86_64): lane by lane the same operations as the one-triangle test, in the
+//! same order, so each lane's answer is [`ShearedRay::intersect`]'s bit for bit.
 
-use glam::Vec3;
+use glam::{Vec3, Vec4};
 
 use crate::ray::Ray;
 
@@ -96,6 +100,65 @@ impl ShearedRay {
         }
         Some((t, v * inv_det, w * inv_det))
     }
+
+    /// [`ShearedRay::intersect`] of four triangles at once, lane by lane: `v[vertex][axis]`
+    /// holds the four triangles' coordinates. Returns the lanes of `valid` that are hit at
+    /// `0 < t <= t_max` (bit per lane), and each lane's `t` and barycentrics (meaningless in
+    /// a lane not hit).
+    #[inline(always)]
+    pub fn intersect4(
+        &self,
+        v: &[[Vec4; 3]; 3],
+        valid: u32,
+        t_max: f32,
+    ) -> (u32, Vec4, Vec4, Vec4) {
+        let (kx, ky, kz) = (self.kx, self.ky, self.kz);
+        let o = self.origin;
+        let o = [Vec4::splat(o.x), Vec4::splat(o.y), Vec4::splat(o.z)];
+        // Each vertex relative to the origin, along the shear's axes (x, y, z).
+        let rel = |p: &[Vec4; 3]| [p[kx] - o[kx], p[ky] - o[ky], p[kz] - o[kz]];
+        let (a, b, c) = (rel(&v[0]), rel(&v[1]), rel(&v[2]));
+        let (sx, sy, sz) = (
+            Vec4::splat(self.sx),
+            Vec4::splat(self.sy),
+            Vec4::splat(self.sz),
+        );
+        let (ax, ay) = (a[0] - sx * a[2], a[1] - sy * a[2]);
+        let (bx, by) = (b[0] - sx * b[2], b[1] - sy * b[2]);
+        let (cx, cy) = (c[0] - sx * c[2], c[1] - sy * c[2]);
+        let mut u = cx * by - cy * bx;
+        let mut v = ax * cy - ay * cx;
+        let mut w = bx * ay - by * ax;
+        let zero = Vec4::ZERO;
+        // As in the one-triangle test, in double precision where a product rounded to zero.
+        let mut edges = (u.cmpeq(zero) | v.cmpeq(zero) | w.cmpeq(zero)).bitmask() & valid;
+        while edges != 0 {
+            let i = edges.trailing_zeros() as usize;
+            edges &= edges - 1;
+            let (ax, ay, bx, by, cx, cy) = (
+                f64::from(ax[i]),
+                f64::from(ay[i]),
+                f64::from(bx[i]),
+                f64::from(by[i]),
+                f64::from(cx[i]),
+                f64::from(cy[i]),
+            );
+            u[i] = (cx * by - cy * bx) as f32;
+            v[i] = (ax * cy - ay * cx) as f32;
+            w[i] = (bx * ay - by * ax) as f32;
+        }
+        let outside = (u.cmplt(zero) | v.cmplt(zero) | w.cmplt(zero))
+            & (u.cmpgt(zero) | v.cmpgt(zero) | w.cmpgt(zero));
+        let det = u + v + w;
+        let az = sz * a[2];
+        let bz = sz * b[2];
+        let cz = sz * c[2];
+        let inv_det = Vec4::ONE / det;
+        let t = (u * az + v * bz + w * cz) * inv_det;
+        // A NaN `t` fails both comparisons, as it fails the one-triangle test.
+        let hit = !outside & det.cmpne(zero) & t.cmpgt(zero) & t.cmple(Vec4::splat(t_max));
+        (hit.bitmask() & valid, t, v * inv_det, w * inv_det)
+    }
 }
 
 #[cfg(test)]
@@ -146,6 +209,65 @@ mod tests {
                 r.intersect(p0, p1, p2, 9.0).is_some() || r.intersect(p0, p2, p3, 9.0).is_some();
             assert!(hit, "diagonal point {s}");
         }
+    }
+
+    /// Triangles and rays on a coarse grid (so that rays pass exactly through edges and
+    /// vertices, and some triangles are degenerate), four triangles at a time with every
+    /// subset of lanes valid: each lane equals the one-triangle test, bit for bit.
+    #[test]
+    fn each_lane_equals_the_one_triangle_test() {
+        use crate::rng::PathKey;
+        // A point of the grid from dimensions 0 to 2 of `depth`.
+        let point = |k: &PathKey, depth: u32| {
+            Vec3::from_array(std::array::from_fn(|axis| {
+                (k.uniform(depth, axis as u32) * 5.0).floor() * 0.5 - 1.0
+            }))
+        };
+        let (mut hits, mut edges) = (0, 0);
+        for i in 0..100_000u32 {
+            let k = PathKey::new(31, i, 0);
+            let dir = match i % 4 {
+                0 => point(&k, 0) - point(&k, 1),
+                1 => Vec3::new(k.uniform(2, 0), k.uniform(2, 1), k.uniform(2, 2)) - 0.5,
+                2 => Vec3::new(0.0, point(&k, 3).y, 1.0),
+                _ => -Vec3::Z,
+            };
+            if dir == Vec3::ZERO {
+                continue;
+            }
+            let r = ShearedRay::new(&Ray {
+                origin: point(&k, 4) + Vec3::Z * 2.0,
+                dir,
+                t_max: f32::INFINITY,
+            });
+            let tris: [[Vec3; 3]; 4] = std::array::from_fn(|lane| {
+                let kt = PathKey::new(32, i, lane as u32);
+                [point(&kt, 0), point(&kt, 1), point(&kt, 2)]
+            });
+            let v: [[Vec4; 3]; 3] = std::array::from_fn(|vertex| {
+                std::array::from_fn(|axis| Vec4::from_array(tris.map(|tri| tri[vertex][axis])))
+            });
+            let t_max = [f32::INFINITY, 3.0, 1.0][i as usize % 3];
+            let valid = i % 16;
+            let (mask, t, b1, b2) = r.intersect4(&v, valid, t_max);
+            for (lane, [p0, p1, p2]) in tris.into_iter().enumerate() {
+                let got = (mask >> lane & 1 == 1)
+                    .then(|| [t[lane], b1[lane], b2[lane]].map(f32::to_bits));
+                let expected = (valid >> lane & 1 == 1)
+                    .then(|| r.intersect(p0, p1, p2, t_max))
+                    .flatten()
+                    .map(|(t, b1, b2)| [t, b1, b2].map(f32::to_bits));
+                assert_eq!(got, expected, "ray {i} lane {lane}: {r:?} {p0} {p1} {p2}");
+                if let Some([_, b1, b2]) = expected.map(|e| e.map(f32::from_bits)) {
+                    hits += 1;
+                    edges += usize::from(b1 == 0.0 || b2 == 0.0 || b1 + b2 == 1.0);
+                }
+            }
+        }
+        assert!(
+            hits > 5_000 && edges > 500,
+            "hits {hits}, on an edge or vertex {edges}"
+        );
     }
 
     #[test]

@@ -11,7 +11,7 @@
 
 use std::time::Duration;
 
-use glam::{Vec3, Vec3A};
+use glam::{Vec3, Vec3A, Vec4};
 use obvhs::{BvhBuildParams, triangle::Triangle};
 
 #[cfg(target_arch = "x86_64")]
@@ -60,21 +60,56 @@ impl TraceCounters {
 /// γ(3) of pbrt-v4: the bound on the relative error of three float operations.
 const GAMMA3: f32 = 3.0 * f32::EPSILON * 0.5 / (1.0 - 3.0 * f32::EPSILON * 0.5);
 
-/// A four-wide BVH over the scene's triangles, with the triangles stored in leaf order.
+/// A four-wide BVH over the scene's triangles, with the triangles stored by leaf, four to a
+/// block.
 pub struct Bvh {
     nodes: HugeSlice<Node4>,
-    /// The triangles in leaf order.
-    tris: HugeSlice<LeafTri>,
+    /// The leaves' triangles. A leaf lane of a node names its first slot (block · 4 +
+    /// lane) and its triangle count; its triangles fill that many slots in order.
+    blocks: HugeSlice<LeafTris>,
 }
 
-/// A triangle of a leaf: its vertices and its index in the scene side by side, so that a hit
-/// needs no second fetch (a separate array of indices cost a cache miss per hit found).
+/// Four triangle slots, lane by lane, as the four-wide triangle test reads them
+/// (`ShearedRay::intersect4`): per vertex and axis the four triangles' coordinates, and
+/// beside them their indices in the scene, so that a hit needs no second fetch (a separate
+/// array of indices cost a cache miss per hit found). A leaf's triangles are tested at once
+/// where they share a block.
+///
+/// Leaves are packed in the order the nodes name them, each into the block being filled if
+/// it fits there whole, else from the start of a new one. A leaf holds about two triangles,
+/// and a block of its own per leaf took 60 % more memory than the triangles one by one; packed,
+/// on the 5 M-triangle benchmark scene the nodes and blocks take 382 MB against 363 MB before.
+/// An unused slot repeats the block's first triangle and is never reported.
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-struct LeafTri {
-    v: [Vec3; 3],
-    prim: u32,
+#[repr(C, align(32))]
+struct LeafTris {
+    v: [[Vec4; 3]; 3],
+    prim: [u32; 4],
 }
+
+/// An unused slot of a block being packed.
+const UNUSED: u32 = u32::MAX;
+
+impl LeafTris {
+    /// The block of the triangles `slots` (indices into `tris`, the first used).
+    fn new(tris: &[[Vec3; 3]], slots: &[u32]) -> Self {
+        let prim: [u32; 4] = std::array::from_fn(|lane| match slots[lane] {
+            UNUSED => slots[0],
+            p => p,
+        });
+        LeafTris {
+            v: std::array::from_fn(|vertex| {
+                std::array::from_fn(|axis| {
+                    Vec4::from_array(prim.map(|p| tris[p as usize][vertex][axis]))
+                })
+            }),
+            prim,
+        }
+    }
+}
+
+/// Triangle slots per block.
+const BLOCK: usize = 4;
 
 /// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
 /// to 128 deep, spilling to the heap only for deeper trees.
@@ -169,7 +204,7 @@ impl Bvh {
         if tris.is_empty() {
             return Bvh {
                 nodes: HugeSlice::new(Vec::new()),
-                tris: HugeSlice::new(Vec::new()),
+                blocks: HugeSlice::new(Vec::new()),
             };
         }
         let obvhs_tris: Vec<Triangle> = tris
@@ -185,17 +220,31 @@ impl Bvh {
             leaf_params(),
             &mut Duration::default(),
         );
-        let leaf_tris = bvh2
-            .primitive_indices
-            .iter()
-            .map(|&prim| LeafTri {
-                v: tris[prim as usize],
-                prim,
-            })
+        let mut nodes = wide::collapse(&bvh2.nodes);
+        // Each leaf lane is pointed at its slots, packed in the order the nodes name them.
+        let mut slots = Vec::new();
+        for node in &mut nodes {
+            for lane in 0..4 {
+                let count = usize::from(node.count[lane]);
+                if node.valid >> lane & 1 == 0 || count == 0 {
+                    continue;
+                }
+                if slots.len() % BLOCK + count > BLOCK {
+                    slots.resize(slots.len().next_multiple_of(BLOCK), UNUSED);
+                }
+                let first = node.child[lane] as usize;
+                node.child[lane] = u32::try_from(slots.len()).expect("fewer than 2^32 triangles");
+                slots.extend_from_slice(&bvh2.primitive_indices[first..first + count]);
+            }
+        }
+        slots.resize(slots.len().next_multiple_of(BLOCK), UNUSED);
+        let blocks = slots
+            .chunks(BLOCK)
+            .map(|b| LeafTris::new(tris, b))
             .collect();
         Bvh {
-            nodes: HugeSlice::new(wide::collapse(&bvh2.nodes)),
-            tris: HugeSlice::new(leaf_tris),
+            nodes: HugeSlice::new(nodes),
+            blocks: HugeSlice::new(blocks),
         }
     }
 
@@ -204,9 +253,9 @@ impl Bvh {
         self.nodes.len()
     }
 
-    /// Bytes held by the nodes and the leaf-ordered triangles.
+    /// Bytes held by the nodes and the leaves' triangles.
     pub fn memory_bytes(&self) -> usize {
-        self.nodes.len() * size_of::<Node4>() + self.tris.len() * size_of::<LeafTri>()
+        self.nodes.len() * size_of::<Node4>() + self.blocks.len() * size_of::<LeafTris>()
     }
 
     /// The closest hit of `ray` in `(0, ray.t_max]`, ties going to the smallest primitive id.
@@ -277,9 +326,13 @@ impl Bvh {
 }
 
 impl Bvh {
-    /// Tests `pr` against the leaf `(first triangle, count)`, improving `best` (ties to the
-    /// smallest primitive id); true as soon as `stop(best, prim)` ends the traversal after a
-    /// hit. Every traversal tests its leaves through this.
+    /// Tests `pr` against the leaf `(first slot, triangle count)`, improving `best` (ties
+    /// to the smallest primitive id); true as soon as `stop(best, prim)` ends the traversal
+    /// after a hit. Every traversal tests its leaves through this.
+    ///
+    /// The leaf's triangles in a block are tested at once against the best distance on
+    /// entry, then taken in order as testing them one by one would: a hit counts only if it
+    /// is still no farther than the best, which an earlier triangle may have improved.
     #[inline(always)]
     fn leaf(
         &self,
@@ -289,19 +342,31 @@ impl Bvh {
         stop: impl Fn(&Hit, u32) -> bool,
         best: &mut Hit,
     ) -> bool {
-        let first = first as usize;
-        for i in first..first + count as usize {
-            counters.tri_tests += 1;
-            let LeafTri {
-                v: [p0, p1, p2],
-                prim,
-            } = self.tris[i];
-            if let Some((t, u, v)) = pr.sheared.intersect(p0, p1, p2, best.t)
-                && (t < best.t || prim < best.prim)
-            {
-                *best = Hit { t, prim, u, v };
-                if stop(best, prim) {
-                    return true;
+        let (first, end) = (first as usize, first as usize + usize::from(count));
+        counters.tri_tests += u64::from(count);
+        let blocks = first / BLOCK..end.div_ceil(BLOCK);
+        for (b, block) in blocks.clone().zip(&self.blocks[blocks]) {
+            // The leaf's slots in this block: lanes `lo..hi`.
+            let (lo, hi) = (
+                first.saturating_sub(b * BLOCK),
+                (end - b * BLOCK).min(BLOCK),
+            );
+            let valid = (1u32 << hi) - (1u32 << lo);
+            let (mut hits, t, b1, b2) = pr.sheared.intersect4(&block.v, valid, best.t);
+            while hits != 0 {
+                let lane = hits.trailing_zeros() as usize;
+                hits &= hits - 1;
+                let (t, prim) = (t[lane], block.prim[lane]);
+                if t <= best.t && (t < best.t || prim < best.prim) {
+                    *best = Hit {
+                        t,
+                        prim,
+                        u: b1[lane],
+                        v: b2[lane],
+                    };
+                    if stop(best, prim) {
+                        return true;
+                    }
                 }
             }
         }
@@ -309,7 +374,7 @@ impl Bvh {
     }
 
     /// Asks for the subtree `(child, leaf count)` ahead of its visit: an inner node's two
-    /// cache lines, or a leaf's triangles. Only a hint to the memory system (`prefetcht0` on
+    /// cache lines, or a leaf's blocks. Only a hint to the memory system (`prefetcht0` on
     /// x86_64): it changes no result, but a descent advanced among others (see
     /// [`Bvh::closest_interleaved`]) then finds its next node arrived instead of waiting
     /// for it, and the wait does not hold back the instructions behind it as a load would.
@@ -318,12 +383,14 @@ impl Bvh {
         use mem_prefetch::prefetch_read_data;
         let first = child as usize;
         if count > 0 {
-            // Triangles are 40 bytes apart, so each starting address, and the last one's
-            // end, touch every cache line of the leaf.
-            let leaf = &self.tris[first..first + count as usize];
-            leaf.iter().for_each(prefetch_read_data::<_, 3>);
-            if let Some(last) = leaf.last() {
-                prefetch_read_data::<_, 3>(&last.prim);
+            // A block's 160 bytes: addresses 64 bytes apart from its start, and its end, touch
+            // every cache line it spans.
+            let end = first + usize::from(count);
+            for block in &self.blocks[first / BLOCK..end.div_ceil(BLOCK)] {
+                prefetch_read_data::<_, 3>(&block.v[0][0]);
+                prefetch_read_data::<_, 3>(&block.v[1][1]);
+                prefetch_read_data::<_, 3>(&block.v[2][2]);
+                prefetch_read_data::<_, 3>(&block.prim[3]);
             }
         } else {
             let node = &self.nodes[first];
@@ -644,6 +711,84 @@ mod tests {
             let expected: Vec<bool> = expects.iter().map(Hit::is_hit).collect();
             assert!(blocked == expected, "{at_once} at once, occlusion");
         }
+    }
+
+    /// Every leaf a run of slots can be (any first slot, any count, within one block or
+    /// across blocks), its triangles at three depths so that hits tie and later slots hold
+    /// smaller primitive ids: the leaf test finds what testing its triangles one by one in
+    /// slot order finds, and with early exit ends exactly when that finds a hit.
+    #[test]
+    fn a_leaf_is_tested_in_whichever_slots_it_holds() {
+        let tris: Vec<[Vec3; 3]> = (0..12)
+            .map(|j| {
+                let (x, z) = ((j % 4) as f32 * 0.25 - 1.0, -((j % 3) as f32));
+                [
+                    Vec3::new(x, -1.0, z),
+                    Vec3::new(x + 1.5, -1.0, z),
+                    Vec3::new(x, 1.0, z),
+                ]
+            })
+            .collect();
+        let slots: Vec<u32> = (0..12).rev().collect();
+        let bvh = Bvh {
+            nodes: HugeSlice::new(Vec::new()),
+            blocks: HugeSlice::new(
+                slots
+                    .chunks(BLOCK)
+                    .map(|b| LeafTris::new(&tris, b))
+                    .collect(),
+            ),
+        };
+        let mut counters = TraceCounters::default();
+        let (mut found, mut tests) = (0, 0);
+        for first in 0..12 {
+            for count in 1..=12 - first {
+                for i in 0..16u32 {
+                    let k = crate::rng::PathKey::new(41, i, 0);
+                    let ray = Ray {
+                        origin: Vec3::new(k.uniform(0, 0) * 2.0 - 1.0, k.uniform(0, 1) - 0.5, 1.0),
+                        dir: -Vec3::Z,
+                        t_max: [f32::INFINITY, 2.0][i as usize % 2],
+                    };
+                    let sheared = ShearedRay::new(&ray);
+                    let mut expected = unfound(&ray);
+                    for &prim in &slots[first..first + count] {
+                        let [a, b, c] = tris[prim as usize];
+                        if let Some((t, u, v)) = sheared.intersect(a, b, c, expected.t)
+                            && (t < expected.t || prim < expected.prim)
+                        {
+                            expected = Hit { t, prim, u, v };
+                        }
+                    }
+                    let pr = PreparedRay::new(&ray);
+                    let leaf = (first as u32, count as u16);
+                    let mut best = unfound(&ray);
+                    assert!(!bvh.leaf(&pr, leaf, &mut counters, |_, _| false, &mut best));
+                    assert_eq!(best, expected, "slots {first}+{count}, ray {i}");
+                    let mut any = unfound(&ray);
+                    let stopped = bvh.leaf(&pr, leaf, &mut counters, |_, _| true, &mut any);
+                    assert_eq!(stopped, expected.is_hit(), "slots {first}+{count}, ray {i}");
+                    found += usize::from(expected.is_hit());
+                    tests += 2 * count as u64;
+                }
+            }
+        }
+        assert_eq!(counters.tri_tests, tests, "every slot of a leaf is counted");
+        assert!(found > 500, "enough hits to compare: {found}");
+    }
+
+    /// Packing leaves into blocks leaves few slots unused, so the blocks take little more
+    /// memory than the triangles would one by one.
+    #[test]
+    fn leaves_are_packed_into_blocks() {
+        let scene = cornell_spheres(5000).to_scene();
+        let bvh = Bvh::build(&scene.positions);
+        let n = scene.triangle_count();
+        let slots = bvh.blocks.len() * BLOCK;
+        assert!(
+            slots >= n && slots * 4 < n * 5,
+            "{slots} slots for {n} triangles"
+        );
     }
 
     #[test]

@@ -18,7 +18,8 @@
 //! tests and the tie rule (the module documentation of [`super`]).
 
 use super::{
-    Bvh, Descent, LeafTri, PreparedRay, TraceCounters, WIDEN, in_turn, reported, unfound, wide,
+    BLOCK, Bvh, Descent, LeafTris, PreparedRay, TraceCounters, WIDEN, in_turn, reported, unfound,
+    wide,
 };
 use crate::ray::{Hit, Ray};
 
@@ -69,7 +70,8 @@ impl Bvh {
                 }
                 b += match node.count[lane] {
                     0 => bytes[node.child[lane] as usize],
-                    c => usize::from(c) * size_of::<LeafTri>(),
+                    // A leaf's share of the blocks it lies in: its slots.
+                    c => usize::from(c) * size_of::<LeafTris>() / BLOCK,
                 };
             }
             bytes[i] = b;

@@ -25,7 +25,7 @@ pub(super) struct Node4 {
     pub min: [Vec4; 3],
     /// Per axis, the four children's box maxima.
     pub max: [Vec4; 3],
-    /// An inner child's node index, or a leaf child's first triangle (in leaf order).
+    /// An inner child's node index, or a leaf child's first triangle slot (`LeafTris`).
     pub child: [u32; 4],
     /// A leaf child's triangle count; 0 for an inner child.
     pub count: [u16; 4],
