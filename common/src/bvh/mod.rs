@@ -39,7 +39,8 @@ pub struct TraceCounters {
     pub rays: u64,
     /// Child boxes tested (a four-wide node test counts one per child it holds).
     pub node_tests: u64,
-    /// Ray/triangle tests.
+    /// Ray/triangle tests, all the triangles of each leaf visited, since a leaf's triangles are
+    /// tested at once (a shadow ray's leaf too, though its first hit ends the ray).
     pub tri_tests: u64,
     /// Four-wide BVH nodes fetched from memory: one per node visited in per-ray traversal,
     /// one per node and cluster in stream traversal (where one fetch serves all the
