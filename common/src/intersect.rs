@@ -161,6 +161,14 @@ impl ShearedRay {
     }
 }
 
+/// Four triangles lane by lane, as [`ShearedRay::intersect4`] reads them: per vertex and
+/// axis the four triangles' coordinates.
+pub fn by_lane(tris: [[Vec3; 3]; 4]) -> [[Vec4; 3]; 3] {
+    std::array::from_fn(|vertex| {
+        std::array::from_fn(|axis| Vec4::from_array(tris.map(|tri| tri[vertex][axis])))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -244,9 +252,7 @@ mod tests {
                 let kt = PathKey::new(32, i, lane as u32);
                 [point(&kt, 0), point(&kt, 1), point(&kt, 2)]
             });
-            let v: [[Vec4; 3]; 3] = std::array::from_fn(|vertex| {
-                std::array::from_fn(|axis| Vec4::from_array(tris.map(|tri| tri[vertex][axis])))
-            });
+            let v = by_lane(tris);
             let t_max = [f32::INFINITY, 3.0, 1.0][i as usize % 3];
             let valid = i % 16;
             let (mask, t, b1, b2) = r.intersect4(&v, valid, t_max);

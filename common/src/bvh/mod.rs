@@ -78,8 +78,9 @@ pub struct Bvh {
 ///
 /// Leaves are packed in the order the nodes name them, each into the block being filled if
 /// it fits there whole, else from the start of a new one. A leaf holds about two triangles,
-/// and a block of its own per leaf took 60 % more memory than the triangles one by one; packed,
-/// on the 5 M-triangle benchmark scene the nodes and blocks take 382 MB against 363 MB before.
+/// so a block of its own per leaf took 60 % more memory (the nodes and triangles of the 1 M
+/// benchmark scene: 117 against 73 MB); packed, those of the 5 M scene take 382 MB against
+/// 363 MB one triangle at a time.
 /// An unused slot repeats the block's first triangle and is never reported.
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C, align(32))]
@@ -99,11 +100,7 @@ impl LeafTris {
             p => p,
         });
         LeafTris {
-            v: std::array::from_fn(|vertex| {
-                std::array::from_fn(|axis| {
-                    Vec4::from_array(prim.map(|p| tris[p as usize][vertex][axis]))
-                })
-            }),
+            v: crate::intersect::by_lane(prim.map(|p| tris[p as usize])),
             prim,
         }
     }
@@ -111,6 +108,12 @@ impl LeafTris {
 
 /// Triangle slots per block.
 const BLOCK: usize = 4;
+
+/// The blocks that hold the slots `first..first + count` of a leaf.
+#[inline(always)]
+fn blocks_of(first: usize, count: u16) -> std::ops::Range<usize> {
+    first / BLOCK..(first + usize::from(count)).div_ceil(BLOCK)
+}
 
 /// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
 /// to 128 deep, spilling to the heap only for deeper trees.
@@ -345,7 +348,7 @@ impl Bvh {
     ) -> bool {
         let (first, end) = (first as usize, first as usize + usize::from(count));
         counters.tri_tests += u64::from(count);
-        let blocks = first / BLOCK..end.div_ceil(BLOCK);
+        let blocks = blocks_of(first, count);
         for (b, block) in blocks.clone().zip(&self.blocks[blocks]) {
             // The leaf's slots in this block: lanes `lo..hi`.
             let (lo, hi) = (
@@ -386,8 +389,7 @@ impl Bvh {
         if count > 0 {
             // A block's 160 bytes: addresses 64 bytes apart from its start, and its end, touch
             // every cache line it spans.
-            let end = first + usize::from(count);
-            for block in &self.blocks[first / BLOCK..end.div_ceil(BLOCK)] {
+            for block in &self.blocks[blocks_of(first, count)] {
                 prefetch_read_data::<_, 3>(&block.v[0][0]);
                 prefetch_read_data::<_, 3>(&block.v[1][1]);
                 prefetch_read_data::<_, 3>(&block.v[2][2]);
