@@ -185,7 +185,7 @@ impl SceneBuilder {
         let mut push_view = |bin: &mut Vec<u8>, bytes: &[u8], target: u32| {
             let offset = bin.len();
             bin.extend_from_slice(bytes);
-            while bin.len() % 4 != 0 {
+            while !bin.len().is_multiple_of(4) {
                 bin.push(0);
             }
             views.push(json!({"buffer": 0, "byteOffset": offset, "byteLength": bytes.len(), "target": target}));

@@ -70,7 +70,7 @@ pub fn encode_rays(rays: &[Ray]) -> Vec<u8> {
 /// Decodes rays, refusing non-finite origins and directions, directions that are not unit
 /// length (within 1e-3) and negative or NaN `t_max`.
 pub fn decode_rays(bytes: &[u8]) -> Result<Vec<Ray>, WireError> {
-    if bytes.len() % RAY_BYTES != 0 {
+    if !bytes.len().is_multiple_of(RAY_BYTES) {
         return Err(WireError::Length {
             what: "rays",
             len: bytes.len(),
@@ -117,7 +117,7 @@ pub fn encode_hits(hits: &[Hit]) -> Vec<u8> {
 
 /// Decodes hits, refusing a hit with a NaN distance or barycentrics.
 pub fn decode_hits(bytes: &[u8]) -> Result<Vec<Hit>, WireError> {
-    if bytes.len() % HIT_BYTES != 0 {
+    if !bytes.len().is_multiple_of(HIT_BYTES) {
         return Err(WireError::Length {
             what: "hits",
             len: bytes.len(),

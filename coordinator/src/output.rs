@@ -54,7 +54,7 @@ pub struct Preview {
 
 impl Observer for Preview {
     fn pass_done(&self, report: &PassDone, film: &Film, _position: &Position) {
-        if (report.pass + 1) % self.every != 0 || report.done >= report.total {
+        if !(report.pass + 1).is_multiple_of(self.every) || report.done >= report.total {
             return;
         }
         match self.outputs.write(film) {
