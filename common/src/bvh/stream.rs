@@ -8,7 +8,9 @@
 //!
 //! At a node each live ray is tested against the node's four child boxes at once (two rays
 //! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
-//! list of its rays. Children are visited nearer-first along the cluster's mean direction.
+//! list of its rays. Where the CPU has AVX-512, sixteen rays are tested per instruction
+//! instead, a ray in each lane, one child box at a time, and the lists carry the rays' data
+//! (`stream/lanes.rs`). Children are visited nearer-first along the cluster's mean direction.
 //! The lists live in one arena: a stack entry names its child's list, and the lists of one
 //! node's children are appended farthest first, after the node's own list. The entry popped
 //! next is always the last list written, so a node's children's lists start at its own
@@ -38,7 +40,7 @@ use std::ops::Range;
 
 use glam::Vec3;
 #[cfg(target_arch = "x86_64")]
-use pulp::x86::V3;
+use pulp::x86::{V3, V4};
 
 #[cfg(target_arch = "x86_64")]
 use super::wide_avx::{self, Node4x2};
@@ -46,6 +48,9 @@ use super::{
     Bvh, Descent, Node4, PreparedRay, TraceCounters, Tree, WIDEN, reported, step, unfound, wide,
 };
 use crate::ray::{Hit, Ray};
+
+#[cfg(target_arch = "x86_64")]
+mod lanes;
 
 /// Buffers reused from cluster to cluster (one per thread).
 pub struct StreamScratch {
@@ -74,12 +79,22 @@ pub struct StreamScratch {
     /// benchmark reads them from a fresh scratch).
     pub tally: StreamTally,
     /// Whether the filter tests two rays per instruction where the CPU has AVX2 (the
-    /// default); false keeps the portable test, for the benchmark's comparison. Either way
-    /// the results are the same bits.
+    /// default) and does not test a ray per lane (`ray_lanes`); false keeps the portable
+    /// test, for the benchmark's comparison. Either way the results are the same bits.
     pub pair_filter: bool,
     /// The eight-lane token, when this CPU has AVX2.
     #[cfg(target_arch = "x86_64")]
     simd: Option<V3>,
+    /// Whether the stream tests sixteen rays per instruction, a ray in each lane
+    /// (`stream/lanes.rs`), where the CPU has AVX-512; false keeps the filters above. Either
+    /// way the results are the same bits.
+    pub ray_lanes: bool,
+    /// The sixteen-lane token, when this CPU has AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    simd16: Option<V4>,
+    /// The lists of `stream/lanes.rs`, column by column.
+    #[cfg(target_arch = "x86_64")]
+    columns: lanes::Columns,
 }
 
 /// Makes `v` at least `n` long, writing `fill` only into entries it adds. The stream's
@@ -332,8 +347,24 @@ impl Default for StreamScratch {
             pair_filter: true,
             #[cfg(target_arch = "x86_64")]
             simd: wide_avx::token(),
+            ray_lanes: true,
+            #[cfg(target_arch = "x86_64")]
+            simd16: lanes::token(),
+            #[cfg(target_arch = "x86_64")]
+            columns: lanes::Columns::default(),
             tally: StreamTally::default(),
         }
+    }
+}
+
+impl StreamScratch {
+    /// Whether this scratch's streams test a ray per lane (`ray_lanes` set and the CPU has
+    /// AVX-512).
+    pub fn uses_ray_lanes(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return self.ray_lanes && self.simd16.is_some();
+        #[cfg(not(target_arch = "x86_64"))]
+        false
     }
 }
 
@@ -348,7 +379,7 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        stream(self, rays, ids, counters, scratch, false);
+        self.stream(rays, ids, counters, scratch, false);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
             *o = reported(b);
         }
@@ -364,10 +395,27 @@ impl Bvh {
         counters: &mut TraceCounters,
         scratch: &mut StreamScratch,
     ) {
-        stream(self, rays, ids, counters, scratch, true);
+        self.stream(rays, ids, counters, scratch, true);
         for (o, b) in out.iter_mut().zip(&scratch.best) {
             *o = b.is_hit();
         }
+    }
+
+    /// [`stream`] with the scratch's filter: a ray in each of sixteen lanes where the CPU has
+    /// AVX-512 and the scratch asks for it, else a ray's four boxes in the lanes of one test.
+    fn stream(
+        &self,
+        rays: &[Ray],
+        ids: &[u32],
+        counters: &mut TraceCounters,
+        s: &mut StreamScratch,
+        any_hit: bool,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(simd) = s.simd16.filter(|_| s.ray_lanes) {
+            return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+        }
+        stream(self, rays, ids, counters, s, any_hit);
     }
 }
 
@@ -382,67 +430,27 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
     s: &mut StreamScratch,
     any_hit: bool,
 ) {
-    let n = ids.len();
-    counters.rays += n as u64;
-    s.prepared.clear();
-    s.best.clear();
-    s.arena.clear();
-    s.stack.clear();
-    let mut mean = Vec3::ZERO;
-    // The cluster's rays are gathered first, in a loop of nothing but loads: gathered by
-    // id from a large array, each is likely a cache miss, and only a short loop keeps
-    // many of those misses in flight at once.
-    s.gathered.clear();
-    s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
-    for r in &s.gathered {
-        s.prepared.push(PreparedRay::new(r));
-        s.best.push(unfound(r));
-        mean += r.dir;
-    }
-    if tree.is_empty() || n == 0 {
+    let Some(mean) = prepare(tree, rays, ids, counters, s) else {
         return;
-    }
+    };
+    let n = ids.len();
     let solo = s.solo_below;
-    let slots = s.interleave.max(1);
-    s.slot_rays.clear();
-    s.slot_rays.resize(slots, None);
-    s.descents
-        .resize_with(slots.max(s.descents.len()), Descent::new);
     s.arena.extend((0..n as u32).map(|i| (i, 0.0)));
     s.stack.push((0, 0, 0, n as u32));
     while let Some((child, count, start, len)) = s.stack.pop() {
         let (start, len) = (start as usize, len as usize);
         if count > 0 {
             for k in start..start + len {
-                let Some(i) = s.live(k) else {
-                    continue;
-                };
-                let best = &mut s.best[i];
-                if tree.bvh().leaf(
-                    &s.prepared[i],
-                    (child, count),
-                    counters,
-                    |_, _| any_hit,
-                    best,
-                ) {
-                    best.t = FINISHED;
+                if let Some(i) = s.live(k) {
+                    leaf(tree, s, counters, any_hit, (child, count), i);
                 }
             }
             continue;
         }
         if len < solo {
             for k in start..start + len {
-                let Some(i) = s.live(k) else {
-                    continue;
-                };
-                let slot = match s.slot_rays.iter().position(Option::is_none) {
-                    Some(free) => free,
-                    None => advance(tree, s, counters, any_hit, true),
-                };
-                s.descents[slot].start(child);
-                s.slot_rays[slot] = Some(i as u32);
-                if slots == 1 {
-                    advance(tree, s, counters, any_hit, false);
+                if let Some(i) = s.live(k) {
+                    hand_off(tree, s, counters, any_hit, child, i);
                 }
             }
             continue;
@@ -451,11 +459,7 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
         counters.node_fetches += 1;
         let tests_before = counters.node_tests;
         let entered = tree.filter(s, node, start..start + len, counters);
-        let tests = counters.node_tests - tests_before;
-        s.tally.filter_node_tests += tests;
-        if entered.count_ones() <= 1 {
-            s.tally.unsplit_node_tests += tests;
-        }
+        unsplit(s, counters.node_tests - tests_before, entered);
         // Children's lists are appended farthest first along the cluster's mean
         // direction, so the nearest is on top of the stack and at the arena's end.
         let (lanes, m) = wide::lanes_by(entered, T::centre_dot(node, mean).map(|c| -c));
@@ -484,6 +488,96 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
         }
     }
     advance(tree, s, counters, any_hit, false);
+}
+
+/// Starts a stream: copies the rays `ids` of `rays` in, prepares them, clears their best
+/// hits and the lists, and frees every descent slot; the sum of the rays' directions, or
+/// `None` when there is nothing to trace.
+#[inline(always)]
+fn prepare<const N: usize, T: StreamTree<N>>(
+    tree: &T,
+    rays: &[Ray],
+    ids: &[u32],
+    counters: &mut TraceCounters,
+    s: &mut StreamScratch,
+) -> Option<Vec3> {
+    counters.rays += ids.len() as u64;
+    s.prepared.clear();
+    s.best.clear();
+    s.arena.clear();
+    s.stack.clear();
+    let mut mean = Vec3::ZERO;
+    // The cluster's rays are gathered first, in a loop of nothing but loads: gathered by
+    // id from a large array, each is likely a cache miss, and only a short loop keeps
+    // many of those misses in flight at once.
+    s.gathered.clear();
+    s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
+    for r in &s.gathered {
+        s.prepared.push(PreparedRay::new(r));
+        s.best.push(unfound(r));
+        mean += r.dir;
+    }
+    if tree.is_empty() || ids.is_empty() {
+        return None;
+    }
+    let slots = s.interleave.max(1);
+    s.slot_rays.clear();
+    s.slot_rays.resize(slots, None);
+    s.descents
+        .resize_with(slots.max(s.descents.len()), Descent::new);
+    Some(mean)
+}
+
+/// Tests ray `i` against the leaf `(first slot, count)`; an occlusion ray that hits is
+/// finished.
+#[inline(always)]
+fn leaf<const N: usize, T: StreamTree<N>>(
+    tree: &T,
+    s: &mut StreamScratch,
+    counters: &mut TraceCounters,
+    any_hit: bool,
+    subtree: (u32, u16),
+    i: usize,
+) {
+    let best = &mut s.best[i];
+    if tree
+        .bvh()
+        .leaf(&s.prepared[i], subtree, counters, |_, _| any_hit, best)
+    {
+        best.t = FINISHED;
+    }
+}
+
+/// Hands ray `i` to a per-ray descent of the subtree under inner node `child`, in a free
+/// slot once there is one (advancing the others until one ends).
+#[inline(always)]
+fn hand_off<const N: usize, T: StreamTree<N>>(
+    tree: &T,
+    s: &mut StreamScratch,
+    counters: &mut TraceCounters,
+    any_hit: bool,
+    child: u32,
+    i: usize,
+) {
+    let slot = match s.slot_rays.iter().position(Option::is_none) {
+        Some(free) => free,
+        None => advance(tree, s, counters, any_hit, true),
+    };
+    s.descents[slot].start(child);
+    s.slot_rays[slot] = Some(i as u32);
+    if s.slot_rays.len() == 1 {
+        advance(tree, s, counters, any_hit, false);
+    }
+}
+
+/// Adds a filter's `tests` to the tally, and to its unsplit part when the rays `entered`
+/// at most one child between them.
+#[inline(always)]
+fn unsplit(s: &mut StreamScratch, tests: u64, entered: u32) {
+    s.tally.filter_node_tests += tests;
+    if entered.count_ones() <= 1 {
+        s.tally.unsplit_node_tests += tests;
+    }
 }
 
 /// Advances the handed-over descents in turn, one node or leaf each, until one ends
@@ -529,23 +623,31 @@ mod tests {
     use super::*;
     use crate::procedural::cornell_spheres;
 
-    /// A million rays (four seeds of 250 k), in clusters of 1 to 292 rays, with four hand-off
-    /// thresholds, one to eight descents at once and both filters: closest hits and
-    /// occlusion of the stream equal the per-ray ones.
+    /// A million and a quarter rays (five seeds of 250 k, one in eleven moving along only
+    /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to eight
+    /// descents at once and all three filters: closest hits and occlusion of the stream
+    /// equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
         let bvh = Bvh::build(&scene.positions);
         let mut scratch = StreamScratch::default();
         let (mut per_ray, mut streamed) = (TraceCounters::default(), TraceCounters::default());
-        for seed in 0..4u64 {
-            // A pure stream, the default hand-off, a late one, and per-ray from the root,
-            // with handed-over rays traced one by one or several at once.
-            scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX][seed as usize];
-            scratch.interleave = [1, INTERLEAVE, 1, 3][seed as usize];
-            // The filter two rays at once (where the CPU has AVX2) and one at a time.
+        for seed in 0..5u64 {
+            // A pure stream, the default hand-off, a late one, per-ray from the root and the
+            // default again, with handed-over rays traced one by one or several at once.
+            scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX, SOLO_BELOW][seed as usize];
+            scratch.interleave = [1, INTERLEAVE, 1, 3, INTERLEAVE][seed as usize];
+            // A ray per lane (where the CPU has AVX-512), two rays at once (AVX2) and one
+            // at a time.
+            scratch.ray_lanes = seed < 2;
             scratch.pair_filter = seed != 2;
-            let rays = hard_rays(&scene, 250_000, seed);
+            let mut rays = hard_rays(&scene, 250_000, seed);
+            for r in rays.iter_mut().step_by(11) {
+                r.dir[(r.origin.x.to_bits() % 3) as usize] = 0.0;
+                r.dir = r.dir.normalize();
+            }
+            rays.retain(|r| r.dir.is_finite());
             for (c, chunk) in (0..rays.len() as u32)
                 .collect::<Vec<_>>()
                 .chunks(1 + 97 * seed as usize)

@@ -159,8 +159,15 @@ pub struct BoundsRound {
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
-    /// two: [`StreamScratch::pair_filter`] off), traced just before `cold_stream`.
+    /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off), traced
+    /// just before `cold_stream`.
     pub portable_stream: f64,
+    /// The clustering's streams filtering two rays per instruction where the CPU has AVX2
+    /// ([`StreamScratch::ray_lanes`] off), traced just before `portable_stream`.
+    pub pair_stream: f64,
+    /// Whether `cold_stream` tested a ray per lane (the CPU has AVX-512); else it is
+    /// `pair_stream`'s filter.
+    pub ray_lanes: bool,
     /// Streams of the mean cluster size, the rays in endpoint order.
     pub endpoint_stream: f64,
     /// Node fetches per ray of those streams.
@@ -219,6 +226,9 @@ fn bounds(
     let mut scratch = StreamScratch::default();
     let mut portable = StreamScratch::default();
     portable.pair_filter = false;
+    portable.ray_lanes = false;
+    let mut paired = StreamScratch::default();
+    paired.ray_lanes = false;
     let time = |f: &mut dyn FnMut()| {
         let start = Instant::now();
         f();
@@ -270,11 +280,15 @@ fn bounds(
                 bvh.closest_stream(&by_end, ids, out, &mut fetches, &mut scratch);
             }
         });
-        let portable_stream = time(&mut || {
-            each_cluster(clustering, &seq, &mut out, |ids, out| {
-                bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut portable);
-            });
-        });
+        let mut streams = |s: &mut StreamScratch| {
+            time(&mut || {
+                each_cluster(clustering, &seq, &mut out, |ids, out| {
+                    bvh.closest_stream(&by_cluster, ids, out, &mut c, s);
+                });
+            })
+        };
+        let pair_stream = streams(&mut paired);
+        let portable_stream = streams(&mut portable);
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         each_cluster(clustering, &seq, &mut out, |ids, out| {
             cold_stream +=
@@ -294,6 +308,8 @@ fn bounds(
             cold_stream: rate(cold_stream),
             hot_stream: rate(hot_stream),
             portable_stream: rate(portable_stream),
+            pair_stream: rate(pair_stream),
+            ray_lanes: scratch.uses_ray_lanes(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
         });

@@ -605,14 +605,14 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
-    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), and the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one; last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---:|---|---|\n"));
+    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one, and testing a ray in each of sixteen lanes (AVX-512, where the CPU has it; n/a elsewhere) against two rays per instruction; last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | streams, a ray per lane / two rays per instruction | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---|---:|---|---|\n"));
     for s in &report.scenes {
         let r = &s.layouts.bounds.rounds;
         let ratio = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
             ratio_cell(&r.iter().map(f).collect::<Vec<_>>())
         };
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {} |\n",
             s.scene,
             ratio(&|b| b.hot_per_ray / b.cold_per_ray),
             ratio(&|b| b.hot_stream / b.cold_stream),
@@ -620,7 +620,12 @@ fn markdown(report: &BenchReport) -> String {
             ratio(&|b| b.endpoint_stream / b.cold_stream),
             ratio(&|b| b.cold_stream / b.unsorted_interleaved),
             ratio(&|b| b.cold_stream / b.pixel_interleaved),
-            ratio(&|b| b.cold_stream / b.portable_stream),
+            ratio(&|b| b.pair_stream / b.portable_stream),
+            if r.iter().all(|b| b.ray_lanes) {
+                ratio(&|b| b.cold_stream / b.pair_stream)
+            } else {
+                "n/a".to_string()
+            },
             r.last()
                 .map_or(0.0, |b| b.endpoint_stream_node_fetches_per_ray),
             ratio(&|b| b.pixel_grouped_again / b.pixel_grouped_first),
