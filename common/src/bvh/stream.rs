@@ -86,8 +86,10 @@ pub struct StreamScratch {
     #[cfg(target_arch = "x86_64")]
     simd: Option<V3>,
     /// Whether the stream tests sixteen rays per instruction, a ray in each lane
-    /// (`stream/lanes.rs`), where the CPU has AVX-512; false keeps the filters above. Either
-    /// way the results are the same bits.
+    /// (`stream/lanes.rs`), where the CPU has AVX-512 (the default); false keeps the filters
+    /// above. Either way the results are the same bits. On a Zen 5 it traced 1.06-1.09 times
+    /// as fast as the two-ray filter on the 5 M-triangle benchmark scene's depth-1 rays,
+    /// 1.07-1.25 times on the smaller scenes (`bench --rays-only`; BENCHMARKS.md).
     pub ray_lanes: bool,
     /// The sixteen-lane token, when this CPU has AVX-512.
     #[cfg(target_arch = "x86_64")]

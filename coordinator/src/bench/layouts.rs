@@ -158,14 +158,16 @@ pub struct BoundsRound {
     pub cold_stream: f64,
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
+    /// The clustering's streams with the default filter, traced whole, in turn with
+    /// `pair_stream` and `portable_stream` (each round starting one later).
+    pub default_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
-    /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off), traced
-    /// just before `cold_stream`.
+    /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off).
     pub portable_stream: f64,
     /// The clustering's streams filtering two rays per instruction where the CPU has AVX2
-    /// ([`StreamScratch::ray_lanes`] off), traced just before `portable_stream`.
+    /// ([`StreamScratch::ray_lanes`] off).
     pub pair_stream: f64,
-    /// Whether `cold_stream` tested a ray per lane (the CPU has AVX-512); else it is
+    /// Whether the default filter tests a ray per lane (the CPU has AVX-512); else it is
     /// `pair_stream`'s filter.
     pub ray_lanes: bool,
     /// Streams of the mean cluster size, the rays in endpoint order.
@@ -241,7 +243,7 @@ fn bounds(
         }
     });
     let mut rounds = Vec::new();
-    for _ in 0..3 {
+    for round in 0..3 {
         let cold = time(&mut || {
             for r in rays {
                 std::hint::black_box(bvh.closest(r, &mut c));
@@ -287,8 +289,19 @@ fn bounds(
                 });
             })
         };
-        let pair_stream = streams(&mut paired);
-        let portable_stream = streams(&mut portable);
+        // The three filters in turn, each round starting one later, so that none is
+        // always the one traced right after the per-ray traces.
+        let mut filters = [0.0; 3];
+        for k in 0..3 {
+            let f = (k + round) % 3;
+            let s = match f {
+                0 => &mut scratch,
+                1 => &mut paired,
+                _ => &mut portable,
+            };
+            filters[f] = streams(s);
+        }
+        let [default_stream, pair_stream, portable_stream] = filters;
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         each_cluster(clustering, &seq, &mut out, |ids, out| {
             cold_stream +=
@@ -307,6 +320,7 @@ fn bounds(
             pixel_grouped_reversed: rate(grouped[2]),
             cold_stream: rate(cold_stream),
             hot_stream: rate(hot_stream),
+            default_stream: rate(default_stream),
             portable_stream: rate(portable_stream),
             pair_stream: rate(pair_stream),
             ray_lanes: scratch.uses_ray_lanes(),
