@@ -345,6 +345,9 @@ pub struct SoloRun {
     pub mrays_per_s: f64,
     /// Against unsorted per-ray traversal of the same rays, traced just before in the round.
     pub against_unsorted: f64,
+    /// Unsorted per-ray traversal with `interleave` rays at once (the wavefront's traversal
+    /// at that setting), four-wide, traced just before the four-wide stream.
+    pub per_ray_at_once_mrays_per_s: f64,
     pub node_tests_per_ray: f64,
     pub node_fetches_per_ray: f64,
 }
@@ -584,6 +587,8 @@ fn sweep_solo(
     } else {
         &[4]
     };
+    let seq: Vec<u32> = (0..rays.len() as u32).collect();
+    let mut per_ray_at_once = 0.0;
     for round in 0..3 {
         let mut c = TraceCounters::default();
         let start = Instant::now();
@@ -597,6 +602,14 @@ fn sweep_solo(
         {
             scratch.solo_below = solo;
             scratch.interleave = interleave;
+            if width == 4 {
+                let start = Instant::now();
+                let mut c = TraceCounters::default();
+                prepared
+                    .bvh
+                    .closest_interleaved(rays, &seq, hits, &mut c, interleave);
+                per_ray_at_once = mrays_per_s(rays.len(), start);
+            }
             let mut c = TraceCounters::default();
             let start = Instant::now();
             if width == 4 {
@@ -615,7 +628,7 @@ fn sweep_solo(
             }
             let v = mrays_per_s(rays.len(), start);
             eprintln!(
-                "bench: solo sweep round {round}: {width}-wide, below {solo}, {interleave} at once: {v:.3} Mrays/s, {:.2}x unsorted",
+                "bench: solo sweep round {round}: {width}-wide, below {solo}, {interleave} at once: {v:.3} Mrays/s, {:.2}x unsorted; per ray {interleave} at once {per_ray_at_once:.3} Mrays/s",
                 v / unsorted
             );
             runs.push(SoloRun {
@@ -625,6 +638,7 @@ fn sweep_solo(
                 interleave,
                 mrays_per_s: v,
                 against_unsorted: v / unsorted,
+                per_ray_at_once_mrays_per_s: per_ray_at_once,
                 node_tests_per_ray: c.node_tests as f64 / n,
                 node_fetches_per_ray: c.node_fetches as f64 / n,
             });

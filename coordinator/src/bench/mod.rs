@@ -637,11 +637,11 @@ fn markdown(report: &BenchReport) -> String {
         .iter()
         .any(|s| !s.layouts.solo_sweep.is_empty())
     {
-        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal (four-wide) of the same round; where the CPU has AVX2 each setting also over the eight-wide tree (an experiment):\n\n| scene | round | node width | hand-off below | descents at once | stream Mrays/s | against unsorted | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        md.push_str("\nStreams handing small subtrees to per-ray traversal, the same depth-1 rays and clusters, one thread, against unsorted per-ray traversal (four-wide) of the same round, and beside unsorted per-ray traversal as many rays at once as the stream's descents (the wavefront's traversal at that setting, four-wide, traced just before); where the CPU has AVX2 each setting also over the eight-wide tree (an experiment):\n\n| scene | round | node width | hand-off below | descents at once | stream Mrays/s | against unsorted | per ray as many at once, Mrays/s | node tests/ray | node fetches/ray |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         for s in &report.scenes {
             for r in &s.layouts.solo_sweep {
                 md.push_str(&format!(
-                    "| {} | {} | {} | {} | {} | {:.3} | {:.2}× | {:.1} | {:.2} |\n",
+                    "| {} | {} | {} | {} | {} | {:.3} | {:.2}× | {:.3} | {:.1} | {:.2} |\n",
                     s.scene,
                     r.round,
                     r.width,
@@ -649,6 +649,7 @@ fn markdown(report: &BenchReport) -> String {
                     r.interleave,
                     r.mrays_per_s,
                     r.against_unsorted,
+                    r.per_ray_at_once_mrays_per_s,
                     r.node_tests_per_ray,
                     r.node_fetches_per_ray
                 ));
@@ -686,7 +687,7 @@ fn markdown(report: &BenchReport) -> String {
         .iter()
         .any(|s| !s.layouts.eight_wide.is_empty())
     {
-        md.push_str("\nEight-wide nodes (an experiment: no render uses them), the same depth-1 rays, one thread, back to back with the four-wide tree in each round; the same leaves, boxes tested in the eight lanes of AVX2 with the four-wide test's operations:\n\n| scene | round | nodes, four / eight | one at a time, four Mrays/s | eight | eight / four | 8 at once, four Mrays/s | eight | eight / four | node visits/ray, four / eight | node tests/ray, four / eight | hits differing |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|---:|\n");
+        md.push_str(&format!("\nEight-wide nodes (an experiment: no render uses them), the same depth-1 rays, one thread, back to back with the four-wide tree in each round; the same leaves, boxes tested in the eight lanes of AVX2 with the four-wide test's operations:\n\n| scene | round | nodes, four / eight | one at a time, four Mrays/s | eight | eight / four | {INTERLEAVE} at once, four Mrays/s | eight | eight / four | node visits/ray, four / eight | node tests/ray, four / eight | hits differing |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|---:|\n"));
         for s in &report.scenes {
             for (k, r) in s.layouts.eight_wide.iter().enumerate() {
                 md.push_str(&format!(
@@ -708,7 +709,7 @@ fn markdown(report: &BenchReport) -> String {
                 ));
             }
         }
-        md.push_str("\nThe same trees under the streams, the same rounds: the clusters' streams against per-ray traversal 8 at once in pixel order (the order a render's wavefront meets the rays), each tree against itself and against the other, the rays copied into each order first:\n\n| scene | round | streams, four Mrays/s | eight | eight / four | pixel order 8 at once, four Mrays/s | eight | eight / four | streams / pixel order, four | eight | stream node fetches/ray, four / eight | stream hits differing |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|\n");
+        md.push_str(&format!("\nThe same trees under the streams, the same rounds: the clusters' streams against per-ray traversal {INTERLEAVE} at once in pixel order (the order a render's wavefront meets the rays), each tree against itself and against the other, the rays copied into each order first:\n\n| scene | round | streams, four Mrays/s | eight | eight / four | pixel order {INTERLEAVE} at once, four Mrays/s | eight | eight / four | streams / pixel order, four | eight | stream node fetches/ray, four / eight | stream hits differing |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|\n"));
         for s in &report.scenes {
             for (k, r) in s.layouts.eight_wide.iter().enumerate() {
                 md.push_str(&format!(
