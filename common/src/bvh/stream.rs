@@ -203,11 +203,13 @@ pub const SOLO_BELOW: usize = 8;
 /// advances at once (`trace.rs`). Descents advanced in turn overlap their cache misses, and
 /// since each descent prefetches its next node (`Bvh::prefetch`) more of them pay: on 1 M
 /// depth-1 rays of the 5 M-triangle benchmark scene, one thread, per-ray traversal 8 at once
-/// traced 1.16-1.24 M rays/s in four runs where 4 at once traced 0.76-1.10 (12 at once was
-/// within noise of 8), and streams 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4
-/// (`bench --rays-only`, `--interleave-sweep`; BENCHMARKS.md). Before the prefetch, 4 was
-/// best: 1.16-1.27 times one by one.
-pub const INTERLEAVE: usize = 8;
+/// traced 1.16-1.24 M rays/s in four runs where 4 at once traced 0.76-1.10, and streams
+/// 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4 (`bench --rays-only`,
+/// `--interleave-sweep`; BENCHMARKS.md). On a Zen 5, alternated six times, 12 at once
+/// traced 1.89-2.19 M rays/s per ray against 1.48-1.90 at 8, and streams 2.73-3.08 against
+/// 2.55-2.89 (16 was no better than 12). Before the prefetch, 4 was best: 1.16-1.27 times
+/// one by one.
+pub const INTERLEAVE: usize = 12;
 
 /// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
 /// since entry distances are never negative.
