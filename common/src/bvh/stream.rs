@@ -628,7 +628,7 @@ mod tests {
     use crate::procedural::cornell_spheres;
 
     /// A million and a quarter rays (five seeds of 250 k, one in eleven moving along only
-    /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to eight
+    /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to 12
     /// descents at once and all three filters: closest hits and occlusion of the stream
     /// equal the per-ray ones.
     #[test]
