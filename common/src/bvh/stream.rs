@@ -8,9 +8,10 @@
 //!
 //! At a node each live ray is tested against the node's four child boxes at once (two rays
 //! per instruction where the CPU has AVX2, `wide_avx.rs`), and each entered child gets the
-//! list of its rays. Where the CPU has AVX-512, sixteen rays are tested per instruction
-//! instead, a ray in each lane, one child box at a time, and the lists carry the rays' data
-//! (`stream/lanes.rs`). Children are visited nearer-first along the cluster's mean direction.
+//! list of its rays. By default the rays are tested a vector at a time instead (sixteen
+//! with AVX-512, eight with AVX2), a ray in each lane, one child box at a time, and the
+//! lists carry the rays' data (`stream/lanes.rs`). Children are visited nearer-first along
+//! the cluster's mean direction.
 //! The lists live in one arena: a stack entry names its child's list, and the lists of one
 //! node's children are appended farthest first, after the node's own list. The entry popped
 //! next is always the last list written, so a node's children's lists start at its own
@@ -85,11 +86,12 @@ pub struct StreamScratch {
     /// The eight-lane token, when this CPU has AVX2.
     #[cfg(target_arch = "x86_64")]
     simd: Option<V3>,
-    /// Whether the stream tests sixteen rays per instruction, a ray in each lane
-    /// (`stream/lanes.rs`), where the CPU has AVX-512 (the default); false keeps the filters
-    /// above. Either way the results are the same bits. On a Zen 5 it traced 1.06-1.09 times
-    /// as fast as the two-ray filter on the 5 M-triangle benchmark scene's depth-1 rays,
-    /// 1.07-1.25 times on the smaller scenes (`bench --rays-only`; BENCHMARKS.md).
+    /// Whether the stream tests a ray in each lane (`stream/lanes.rs`), sixteen rays per
+    /// instruction where the CPU has AVX-512, eight where it has AVX2 (the default); false
+    /// keeps the filters above. Either way the results are the same bits. On a Zen 5 sixteen
+    /// lanes traced 1.06-1.09 times as fast as the two-ray filter on the 5 M-triangle
+    /// benchmark scene's depth-1 rays, 1.07-1.25 times on the smaller scenes (`bench
+    /// --rays-only`; BENCHMARKS.md).
     pub ray_lanes: bool,
     /// The sixteen-lane token, when this CPU has AVX-512.
     #[cfg(target_arch = "x86_64")]
@@ -362,13 +364,20 @@ impl Default for StreamScratch {
 }
 
 impl StreamScratch {
-    /// Whether this scratch's streams test a ray per lane (`ray_lanes` set and the CPU has
-    /// AVX-512).
-    pub fn uses_ray_lanes(&self) -> bool {
+    /// How many rays this scratch's streams test per instruction, a ray per lane: 16 where
+    /// the CPU has AVX-512, 8 where it has AVX2, 0 where `ray_lanes` is off or the CPU has
+    /// neither.
+    pub fn ray_lanes_width(&self) -> usize {
         #[cfg(target_arch = "x86_64")]
-        return self.ray_lanes && self.simd16.is_some();
-        #[cfg(not(target_arch = "x86_64"))]
-        false
+        if self.ray_lanes {
+            if self.simd16.is_some() {
+                return 16;
+            }
+            if self.simd.is_some() {
+                return 8;
+            }
+        }
+        0
     }
 }
 
@@ -406,7 +415,8 @@ impl Bvh {
     }
 
     /// [`stream`] with the scratch's filter: a ray in each of sixteen lanes where the CPU has
-    /// AVX-512 and the scratch asks for it, else a ray's four boxes in the lanes of one test.
+    /// AVX-512 and the scratch asks for it, in each of eight where it has AVX2, else a ray's
+    /// four boxes in the lanes of one test.
     fn stream(
         &self,
         rays: &[Ray],
@@ -416,8 +426,13 @@ impl Bvh {
         any_hit: bool,
     ) {
         #[cfg(target_arch = "x86_64")]
-        if let Some(simd) = s.simd16.filter(|_| s.ray_lanes) {
-            return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+        if s.ray_lanes {
+            if let Some(simd) = s.simd16 {
+                return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+            }
+            if let Some(simd) = s.simd {
+                return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+            }
         }
         stream(self, rays, ids, counters, s, any_hit);
     }
@@ -629,7 +644,7 @@ mod tests {
 
     /// A million and a quarter rays (five seeds of 250 k, one in eleven moving along only
     /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to 12
-    /// descents at once and all three filters: closest hits and occlusion of the stream
+    /// descents at once and every filter: closest hits and occlusion of the stream
     /// equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
@@ -642,9 +657,13 @@ mod tests {
             // default again, with handed-over rays traced one by one or several at once.
             scratch.solo_below = [0, SOLO_BELOW, 64, usize::MAX, SOLO_BELOW][seed as usize];
             scratch.interleave = [1, INTERLEAVE, 1, 3, INTERLEAVE][seed as usize];
-            // A ray per lane (where the CPU has AVX-512), two rays at once (AVX2) and one
-            // at a time.
+            // A ray per lane (sixteen where the CPU has AVX-512, then eight where it has
+            // AVX2), two rays at once (AVX2) and one at a time.
             scratch.ray_lanes = seed < 2;
+            #[cfg(target_arch = "x86_64")]
+            if seed == 1 {
+                scratch.simd16 = None;
+            }
             scratch.pair_filter = seed != 2;
             let mut rays = hard_rays(&scene, 250_000, seed);
             for r in rays.iter_mut().step_by(11) {

@@ -167,9 +167,9 @@ pub struct BoundsRound {
     /// The clustering's streams filtering two rays per instruction where the CPU has AVX2
     /// ([`StreamScratch::ray_lanes`] off).
     pub pair_stream: f64,
-    /// Whether the default filter tests a ray per lane (the CPU has AVX-512); else it is
-    /// `pair_stream`'s filter.
-    pub ray_lanes: bool,
+    /// How many rays the default filter tests per instruction, a ray per lane: 16 where the
+    /// CPU has AVX-512, 8 where it has AVX2; 0 where it is `pair_stream`'s filter.
+    pub ray_lanes: usize,
     /// Streams of the mean cluster size, the rays in endpoint order.
     pub endpoint_stream: f64,
     /// Node fetches per ray of those streams.
@@ -188,7 +188,7 @@ fn in_key_order(rays: &[Ray], keys: impl Iterator<Item = u64>) -> Vec<Ray> {
     order.iter().map(|&(_, i)| rays[i as usize]).collect()
 }
 
-/// Measures three rounds of [`Bounds`] on `rays`, whose closest hits are `hits`. The rays are
+/// Measures `rounds` rounds of [`Bounds`] on `rays`, whose closest hits are `hits`. The rays are
 /// first copied into endpoint, pixel and cluster order, so that the orders' rates are those
 /// of the traversal alone: gathering rays from a large array in another order costs a cache
 /// miss per ray, which a render pays in every mode that sorts (the renders' comparisons count
@@ -199,6 +199,7 @@ fn bounds(
     hits: &[Hit],
     pixels: &[u64],
     clustering: &cluster::Clustering,
+    rounds: usize,
 ) -> Bounds {
     let cluster_size = (rays.len() / clustering.clusters.len().max(1)).max(1);
     let bvh = &prepared.bvh;
@@ -242,8 +243,7 @@ fn bounds(
             std::hint::black_box(Instant::now().elapsed());
         }
     });
-    let mut rounds = Vec::new();
-    for round in 0..3 {
+    let rounds = (0..rounds).map(|round| {
         let cold = time(&mut || {
             for r in rays {
                 std::hint::black_box(bvh.closest(r, &mut c));
@@ -309,7 +309,7 @@ fn bounds(
             hot_stream +=
                 time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
         });
-        rounds.push(BoundsRound {
+        BoundsRound {
             cold_per_ray: rate(cold),
             hot_per_ray: rate(hot),
             unsorted_interleaved: rate(unsorted_interleaved),
@@ -323,12 +323,14 @@ fn bounds(
             default_stream: rate(default_stream),
             portable_stream: rate(portable_stream),
             pair_stream: rate(pair_stream),
-            ray_lanes: scratch.uses_ray_lanes(),
+            ray_lanes: scratch.ray_lanes_width(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
-        });
+        }
+    });
+    Bounds {
+        rounds: rounds.collect(),
     }
-    Bounds { rounds }
 }
 
 /// One stream run of `--solo-sweep`.
@@ -552,6 +554,8 @@ pub struct Options {
     pub interleave_sweep: Vec<usize>,
     /// Treelet size limits (KiB) of deferred traversal to sweep.
     pub treelet_sweep: Vec<usize>,
+    /// Rounds of [`Bounds`].
+    pub bounds_rounds: usize,
 }
 
 /// Traces `clustering`'s clusters of `rays` as streams with each threshold of `solos` and
@@ -848,7 +852,14 @@ pub fn compare(
     let treelet_sweep = sweep_treelets(prepared, &rays, &clustering, &hits, &options.treelet_sweep);
     let eight_wide = eight_wide_rounds(prepared, &rays, &hits, &pixels, &clustering);
     let n = rays.len().max(1) as f64;
-    let bounds = bounds(prepared, &rays, &hits, &pixels, &clustering);
+    let bounds = bounds(
+        prepared,
+        &rays,
+        &hits,
+        &pixels,
+        &clustering,
+        options.bounds_rounds,
+    );
     Ok(LayoutResult {
         bounds,
         sorted_per_ray_mrays_per_s: sorted_per_ray,

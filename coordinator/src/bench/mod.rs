@@ -118,6 +118,11 @@ pub struct BenchArgs {
     /// of the same round.
     #[arg(long, value_delimiter = ',')]
     pub treelet_sweep: Vec<usize>,
+    /// Rounds of the rays-only bounds (their table gives the median, lowest and highest
+    /// ratio); more rounds for a steadier comparison of the stream filters, which each round
+    /// traces in turn.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub bounds_rounds: u32,
     /// Instead: in process against a local farm of 1 and 2 worker processes (farm.json,
     /// farm.md); needs clustrace-worker built beside clustrace.
     #[arg(long)]
@@ -605,14 +610,25 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_fetches_per_ray
         ));
     }
-    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of three rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one, and testing a ray in each of sixteen lanes (AVX-512, where the CPU has it; n/a elsewhere) against two rays per instruction (these three filters traced in turn, each round starting one later); last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | streams, a ray per lane / two rays per instruction | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---|---:|---|---|\n"));
+    let bounds_rounds = report
+        .scenes
+        .first()
+        .map_or(0, |s| s.layouts.bounds.rounds.len());
+    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of {bounds_rounds} rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one, and testing a ray in each lane (sixteen with AVX-512, eight with AVX2, where the CPU has them; n/a elsewhere) against two rays per instruction and against one (these three filters traced in turn, each round starting one later); last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | streams, a ray per lane / two rays per instruction | a ray per lane / one ray per instruction | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---|---|---:|---|---|\n"));
     for s in &report.scenes {
         let r = &s.layouts.bounds.rounds;
         let ratio = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
             ratio_cell(&r.iter().map(f).collect::<Vec<_>>())
         };
+        let lanes = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
+            if r.iter().all(|b| b.ray_lanes > 0) {
+                ratio(f)
+            } else {
+                "n/a".to_string()
+            }
+        };
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {} |\n",
             s.scene,
             ratio(&|b| b.hot_per_ray / b.cold_per_ray),
             ratio(&|b| b.hot_stream / b.cold_stream),
@@ -621,11 +637,8 @@ fn markdown(report: &BenchReport) -> String {
             ratio(&|b| b.cold_stream / b.unsorted_interleaved),
             ratio(&|b| b.cold_stream / b.pixel_interleaved),
             ratio(&|b| b.pair_stream / b.portable_stream),
-            if r.iter().all(|b| b.ray_lanes) {
-                ratio(&|b| b.default_stream / b.pair_stream)
-            } else {
-                "n/a".to_string()
-            },
+            lanes(&|b| b.default_stream / b.pair_stream),
+            lanes(&|b| b.default_stream / b.portable_stream),
             r.last()
                 .map_or(0.0, |b| b.endpoint_stream_node_fetches_per_ray),
             ratio(&|b| b.pixel_grouped_again / b.pixel_grouped_first),
@@ -895,6 +908,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                     solo_sweep: args.solo_sweep.clone(),
                     interleave_sweep: args.interleave_sweep.clone(),
                     treelet_sweep: args.treelet_sweep.clone(),
+                    bounds_rounds: args.bounds_rounds as usize,
                 },
             )
         })?;
