@@ -144,12 +144,20 @@ impl NodeStack {
 
     /// Pushes the first `count` of `entries` (`count` at most three), in order. While the
     /// fixed part has room it writes all three and counts only `count`, so that no branch
-    /// depends on `count`.
+    /// depends on `count`. Each field is written on its own: copied as whole entries, they were
+    /// first stored field by field into a temporary and loaded back in wider pieces, loads
+    /// the CPU cannot forward from those stores, so each waited for them.
     #[inline(always)]
     fn push_first(&mut self, entries: [(u32, u16, f32); 3], count: usize) {
         debug_assert!(count <= 3);
         if self.spill.is_empty() && self.len + 3 <= self.small.len() {
-            self.small[self.len..self.len + 3].copy_from_slice(&entries);
+            let top = &mut self.small[self.len..self.len + 3];
+            for k in 0..3 {
+                let (child, count, near) = entries[k];
+                top[k].0 = child;
+                top[k].1 = count;
+                top[k].2 = near;
+            }
             self.len += count;
         } else {
             entries[..count].iter().for_each(|&e| self.push(e));

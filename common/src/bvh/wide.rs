@@ -208,6 +208,10 @@ pub(super) struct PreparedRay {
 }
 
 impl PreparedRay {
+    /// Inlined into its callers, which run inside the AVX2 and AVX-512 functions: called,
+    /// it wrote its 160 bytes to the stack in 16-byte pieces that the caller then copied in
+    /// 32-byte ones, loads the CPU cannot forward from those stores.
+    #[inline(always)]
     pub fn new(ray: &Ray) -> Self {
         let (o, d) = (ray.origin, ray.dir);
         let inv = d.recip();
