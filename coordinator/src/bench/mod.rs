@@ -248,6 +248,16 @@ fn ratio_cell(v: &[f64]) -> String {
     format!("{:.2}x [{lo:.2}, {hi:.2}]", median(v))
 }
 
+/// [`ratio_cell`] and how many of the ratios exceed 1: for two configurations traced in turn
+/// in each round, how often the first was the faster.
+fn wins_cell(v: &[f64]) -> String {
+    if v.is_empty() {
+        return "n/a".into();
+    }
+    let wins = v.iter().filter(|&&r| r > 1.0).count();
+    format!("{}, above 1 in {wins} of {}", ratio_cell(v), v.len())
+}
+
 /// Median of `v` (NaN if empty).
 fn median(v: &[f64]) -> f64 {
     let mut v = v.to_vec();
@@ -614,15 +624,18 @@ fn markdown(report: &BenchReport) -> String {
         .scenes
         .first()
         .map_or(0, |s| s.layouts.bounds.rounds.len());
-    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of {bounds_rounds} rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one, and testing a ray in each lane (sixteen with AVX-512, eight with AVX2, where the CPU has them; n/a elsewhere) against two rays per instruction and against one (these three filters traced in turn, each round starting one later); last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | streams, a ray per lane / two rays per instruction | a ray per lane / one ray per instruction | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---|---|---:|---|---|\n"));
+    md.push_str(&format!("\nBounds on the same depth-1 rays, one thread, our BVH4 (`layouts::Bounds`), ratios of rates measured back to back, median of {bounds_rounds} rounds [lowest, highest]: traversal with hot caches (each ray or cluster traced twice in a row, the second trace timed) against cold, the rays ordered by their own closest hit point against unsorted (per ray, {INTERLEAVE} at once) and against the clusters (streams), and the clusters' streams against unsorted per-ray traversal {INTERLEAVE} at once and against it with the rays in the order of their pixels (as a render's wavefront follows its tiles), the clusters' streams filtering two rays per instruction (AVX2, where the CPU has it) against the portable filter's one, and testing a ray in each lane (sixteen with AVX-512, eight with AVX2, where the CPU has them; n/a elsewhere) against two rays per instruction and against one (these three filters traced in turn, each round starting one later; their cells also count the rounds where the first was faster); last, per-ray traversal {INTERLEAVE} at once in pixel order by groups of {HOT_GROUP} rays, each group traced three times in a row, the second time in the same order and the third in the reverse order, against the first: the second finds the caches warm and every branch going the way it went a moment ago, the third the same caches but the branches in another sequence, so the third shows what misses cost and the second adds what mispredicted branches cost:\n\n| scene | per-ray, hot / cold | streams, hot / cold | endpoint order / unsorted, per ray {INTERLEAVE} at once | endpoint order / clusters, streams | cluster streams / unsorted {INTERLEAVE} at once | cluster streams / pixel order {INTERLEAVE} at once | streams, two rays per filter instruction / one | streams, a ray per lane / two rays per instruction | a ray per lane / one ray per instruction | node fetches/ray, endpoint streams | per ray {INTERLEAVE} at once by groups: again in the same order / first | again in the reverse order / first |\n|---|---|---|---|---|---|---|---|---|---|---:|---|---|\n"));
     for s in &report.scenes {
         let r = &s.layouts.bounds.rounds;
         let ratio = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
             ratio_cell(&r.iter().map(f).collect::<Vec<_>>())
         };
+        let wins = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
+            wins_cell(&r.iter().map(f).collect::<Vec<_>>())
+        };
         let lanes = |f: &dyn Fn(&layouts::BoundsRound) -> f64| {
             if r.iter().all(|b| b.ray_lanes > 0) {
-                ratio(f)
+                wins(f)
             } else {
                 "n/a".to_string()
             }
@@ -636,7 +649,7 @@ fn markdown(report: &BenchReport) -> String {
             ratio(&|b| b.endpoint_stream / b.cold_stream),
             ratio(&|b| b.cold_stream / b.unsorted_interleaved),
             ratio(&|b| b.cold_stream / b.pixel_interleaved),
-            ratio(&|b| b.pair_stream / b.portable_stream),
+            wins(&|b| b.pair_stream / b.portable_stream),
             lanes(&|b| b.default_stream / b.pair_stream),
             lanes(&|b| b.default_stream / b.portable_stream),
             r.last()
@@ -997,6 +1010,15 @@ mod tests {
             err.to_string().contains("no configuration \"streamed\""),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_wins_cell_counts_the_rounds_where_the_first_was_faster() {
+        assert_eq!(
+            wins_cell(&[1.05, 0.94, 1.17, 1.0, 0.98]),
+            "1.00x [0.94, 1.17], above 1 in 2 of 5"
+        );
+        assert_eq!(wins_cell(&[]), "n/a");
     }
 
     #[test]
