@@ -363,19 +363,36 @@ impl Default for StreamScratch {
     }
 }
 
+/// The vector unit a stream with a ray per lane runs on.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum LaneUnit {
+    Sixteen(V4),
+    Eight(V3),
+}
+
 impl StreamScratch {
+    /// The unit this scratch's streams test a ray per lane on: the widest the CPU has, or
+    /// `None` where `ray_lanes` is off or the CPU has neither AVX-512 nor AVX2.
+    #[cfg(target_arch = "x86_64")]
+    fn lane_unit(&self) -> Option<LaneUnit> {
+        if !self.ray_lanes {
+            return None;
+        }
+        self.simd16
+            .map(LaneUnit::Sixteen)
+            .or(self.simd.map(LaneUnit::Eight))
+    }
+
     /// How many rays this scratch's streams test per instruction, a ray per lane: 16 where
     /// the CPU has AVX-512, 8 where it has AVX2, 0 where `ray_lanes` is off or the CPU has
     /// neither.
     pub fn ray_lanes_width(&self) -> usize {
         #[cfg(target_arch = "x86_64")]
-        if self.ray_lanes {
-            if self.simd16.is_some() {
-                return 16;
-            }
-            if self.simd.is_some() {
-                return 8;
-            }
+        match self.lane_unit() {
+            Some(LaneUnit::Sixteen(_)) => return 16,
+            Some(LaneUnit::Eight(_)) => return 8,
+            None => {}
         }
         0
     }
@@ -426,13 +443,14 @@ impl Bvh {
         any_hit: bool,
     ) {
         #[cfg(target_arch = "x86_64")]
-        if s.ray_lanes {
-            if let Some(simd) = s.simd16 {
+        match s.lane_unit() {
+            Some(LaneUnit::Sixteen(simd)) => {
                 return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
             }
-            if let Some(simd) = s.simd {
+            Some(LaneUnit::Eight(simd)) => {
                 return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
             }
+            None => {}
         }
         stream(self, rays, ids, counters, s, any_hit);
     }
