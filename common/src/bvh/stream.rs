@@ -181,8 +181,9 @@ impl StreamTree<4> for Bvh {
     }
 }
 
-/// Node tests of stream traversal by where they are made. The rest of a stream's node tests
-/// (`TraceCounters::node_tests`) are made by the per-ray descents of handed-over rays.
+/// Node and triangle tests of stream traversal by where they are made. The rest of a
+/// stream's tests (`TraceCounters::node_tests`, `tri_tests`) are made by the per-ray descents
+/// of handed-over rays.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct StreamTally {
     /// Made while filtering a list of rays at a node fetched once for all of them.
@@ -192,6 +193,13 @@ pub struct StreamTally {
     /// cone of directions) have replaced, as an entry-point search does: where rays part
     /// ways, each must still be tested to know which way it goes.
     pub unsplit_node_tests: u64,
+    /// Leaves the stream reached with a list holding at least one live ray (the rest of a
+    /// stream's leaves are reached by the descents of handed-over rays).
+    pub leaf_lists: u64,
+    /// The live rays of those lists, each tested against its leaf's triangles.
+    pub leaf_rays: u64,
+    /// Their triangle tests (the rest of `TraceCounters::tri_tests` are the descents').
+    pub leaf_tri_tests: u64,
 }
 
 /// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
@@ -477,11 +485,14 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
     while let Some((child, count, start, len)) = s.stack.pop() {
         let (start, len) = (start as usize, len as usize);
         if count > 0 {
+            let mut any = false;
             for k in start..start + len {
                 if let Some(i) = s.live(k) {
                     leaf(tree, s, counters, any_hit, (child, count), i);
+                    any = true;
                 }
             }
+            s.tally.leaf_lists += u64::from(any);
             continue;
         }
         if len < solo {
@@ -576,6 +587,8 @@ fn leaf<const N: usize, T: StreamTree<N>>(
     subtree: (u32, u16),
     i: usize,
 ) {
+    s.tally.leaf_rays += 1;
+    s.tally.leaf_tri_tests += u64::from(subtree.1);
     let best = &mut s.best[i];
     if tree
         .bvh()
@@ -716,9 +729,10 @@ mod tests {
         );
     }
 
-    /// A stream that never hands over makes all its node tests filtering; one that hands
-    /// over at the root makes none; in between the filter's share lies strictly between, and
-    /// its unsplit tests are a part of it.
+    /// A stream that never hands over makes all its node tests filtering and all its
+    /// triangle tests at the leaves its lists reach; one that hands over at the root makes
+    /// none; in between each share lies strictly between, and the unsplit tests are a part
+    /// of the filter's.
     #[test]
     fn the_tally_splits_node_tests_by_where_they_are_made() {
         let scene = cornell_spheres(2000).to_scene();
@@ -741,16 +755,21 @@ mod tests {
                     &mut scratch,
                 );
             }
-            (scratch.tally, counters.node_tests)
+            (scratch.tally, counters)
         };
-        let (pure, tests) = trace(0);
-        assert_eq!(pure.filter_node_tests, tests);
+        let (pure, counters) = trace(0);
+        assert_eq!(pure.filter_node_tests, counters.node_tests);
+        assert_eq!(pure.leaf_tri_tests, counters.tri_tests);
+        assert!(0 < pure.leaf_lists && pure.leaf_lists < pure.leaf_rays);
         let (per_ray, _) = trace(usize::MAX);
         assert_eq!(per_ray, StreamTally::default());
-        let (handed, tests) = trace(SOLO_BELOW);
+        let (handed, counters) = trace(SOLO_BELOW);
+        let tests = counters.node_tests;
         assert!(0 < handed.filter_node_tests && handed.filter_node_tests < tests);
         assert!(
             0 < handed.unsplit_node_tests && handed.unsplit_node_tests < handed.filter_node_tests
         );
+        assert!(0 < handed.leaf_tri_tests && handed.leaf_tri_tests < counters.tri_tests);
+        assert!(handed.leaf_lists <= handed.leaf_rays && handed.leaf_rays < pure.leaf_rays);
     }
 }

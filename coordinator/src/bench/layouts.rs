@@ -61,6 +61,11 @@ pub struct LayoutResult {
     /// an entry-point search by the cluster's bounding volume could save
     /// ([`clustrace_common::bvh::StreamTally`]).
     pub stream_unsplit_node_tests_per_ray: f64,
+    /// Live rays per leaf list the stream reached (not counting the leaves of handed-over
+    /// rays' descents).
+    pub stream_leaf_rays_per_list: f64,
+    /// The share of the stream's triangle tests made at those leaves.
+    pub stream_leaf_tri_share: f64,
     /// Node tests per ray of per-ray traversal.
     pub per_ray_node_tests_per_ray: f64,
     /// Seconds to cluster the rays (keys, counting or radix sort, cut).
@@ -869,6 +874,9 @@ pub fn compare(
         stream_node_tests_per_ray: stream_counters.node_tests as f64 / n,
         stream_filter_node_tests_per_ray: tally.filter_node_tests as f64 / n,
         stream_unsplit_node_tests_per_ray: tally.unsplit_node_tests as f64 / n,
+        stream_leaf_rays_per_list: tally.leaf_rays as f64 / tally.leaf_lists.max(1) as f64,
+        stream_leaf_tri_share: tally.leaf_tri_tests as f64
+            / stream_counters.tri_tests.max(1) as f64,
         per_ray_node_tests_per_ray: counters.node_tests as f64 / n,
         cluster_s,
         solo_sweep,

@@ -600,11 +600,11 @@ fn markdown(report: &BenchReport) -> String {
             l.cwbvh_disagreements
         ));
     }
-    md.push_str(&format!("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | unsorted per-ray, {INTERLEAVE} at once, Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | of which filtering shared nodes | of which where no rays part | node fetches/ray stream |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
+    md.push_str(&format!("\nSorting and streaming, the same depth-1 rays, one thread, our BVH4:\n\n| scene | rays | clusters | cluster s | unsorted per-ray Mrays/s | unsorted per-ray, {INTERLEAVE} at once, Mrays/s | sorted per-ray Mrays/s | stream Mrays/s | node tests/ray per-ray | node tests/ray stream | of which filtering shared nodes | of which where no rays part | node fetches/ray stream | live rays per leaf list the stream reached | of the stream's triangle tests, made there |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"));
     for s in &report.scenes {
         let l = &s.layouts;
         md.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
+            "| {} | {} | {} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {:.0} % |\n",
             s.scene,
             l.rays,
             l.clusters,
@@ -617,7 +617,9 @@ fn markdown(report: &BenchReport) -> String {
             l.stream_node_tests_per_ray,
             l.stream_filter_node_tests_per_ray,
             l.stream_unsplit_node_tests_per_ray,
-            l.stream_node_fetches_per_ray
+            l.stream_node_fetches_per_ray,
+            l.stream_leaf_rays_per_list,
+            100.0 * l.stream_leaf_tri_share
         ));
     }
     let bounds_rounds = report

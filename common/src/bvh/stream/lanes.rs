@@ -327,6 +327,7 @@ impl<S: Lanes> Run<'_, S> {
         while let Some((child, count, start, len)) = s.stack.pop() {
             let list = start as usize..(start + len) as usize;
             if count > 0 || list.len() < s.solo_below {
+                let mut any = false;
                 for k in list {
                     let i = s.columns.ray[k] as usize;
                     if s.columns.near[k] > s.best[i].t * WIDEN {
@@ -334,10 +335,12 @@ impl<S: Lanes> Run<'_, S> {
                     }
                     if count > 0 {
                         super::leaf(bvh, s, counters, any_hit, (child, count), i);
+                        any = true;
                     } else {
                         hand_off(bvh, s, counters, any_hit, child, i);
                     }
                 }
+                s.tally.leaf_lists += u64::from(any);
                 continue;
             }
             let node = bvh.node(child);
