@@ -42,6 +42,10 @@ pub(in crate::bvh) trait Lanes: Simd {
     fn load(self, col: &[f32], k: usize) -> Self::F;
     fn load_rays(self, col: &[u32], k: usize) -> Self::I;
     fn splat(self, x: f32) -> Self::F;
+    /// The vector whose lane `l` is `lane(l)`, built in registers: scalar stores read back
+    /// as one vector wait for the stores to reach the cache (the loads cannot be forwarded
+    /// from narrower stores).
+    fn by_lane(self, lane: impl Fn(usize) -> f32) -> Self::F;
     fn sub(self, a: Self::F, b: Self::F) -> Self::F;
     fn mul(self, a: Self::F, b: Self::F) -> Self::F;
     /// The lane-wise `minps`/`maxps` (the second operand where either is NaN), as in the
@@ -89,6 +93,28 @@ impl Lanes for V4 {
     #[inline(always)]
     fn splat(self, x: f32) -> __m512 {
         self.avx512f._mm512_set1_ps(x)
+    }
+
+    #[inline(always)]
+    fn by_lane(self, lane: impl Fn(usize) -> f32) -> __m512 {
+        self.avx512f._mm512_setr_ps(
+            lane(0),
+            lane(1),
+            lane(2),
+            lane(3),
+            lane(4),
+            lane(5),
+            lane(6),
+            lane(7),
+            lane(8),
+            lane(9),
+            lane(10),
+            lane(11),
+            lane(12),
+            lane(13),
+            lane(14),
+            lane(15),
+        )
     }
 
     #[inline(always)]
@@ -166,6 +192,20 @@ impl Lanes for V3 {
     #[inline(always)]
     fn splat(self, x: f32) -> __m256 {
         self.avx._mm256_set1_ps(x)
+    }
+
+    #[inline(always)]
+    fn by_lane(self, lane: impl Fn(usize) -> f32) -> __m256 {
+        self.avx._mm256_setr_ps(
+            lane(0),
+            lane(1),
+            lane(2),
+            lane(3),
+            lane(4),
+            lane(5),
+            lane(6),
+            lane(7),
+        )
     }
 
     #[inline(always)]
@@ -373,20 +413,18 @@ fn filter<S: Lanes>(
     let mut filled = [0usize; 4];
     let tests = u64::from(node.valid.count_ones());
     let widen = simd.splat(WIDEN);
-    let mut t_best = [f32::NEG_INFINITY; MAX_LANES];
     let mut before = counters.node_tests;
+    let best = &s.best[..];
+    // The stream has rays, or it would have no list.
+    let last = best.len() - 1;
     for k in list.clone().step_by(S::LANES) {
-        let lanes = (list.end - k).min(S::LANES);
-        for (l, t) in t_best[..S::LANES].iter_mut().enumerate() {
-            *t = if l < lanes {
-                s.best[cols.ray[k + l] as usize].t
-            } else {
-                f32::NEG_INFINITY
-            };
-        }
-        let t_max = simd.load(&t_best, 0);
+        let in_list = u32::MAX >> (32 - (list.end - k).min(S::LANES));
+        // Each ray's best distance; a lane past the list's end reads whatever ray the column
+        // holds there (clamped to one of this stream's), and is then masked out of `live`.
+        let rays = &cols.ray[k..k + S::LANES];
+        let t_max = simd.by_lane(|l| best[(rays[l] as usize).min(last)].t);
         let near = simd.load(&cols.near, k);
-        let live = simd.le(near, simd.mul(t_max, widen));
+        let live = in_list & simd.le(near, simd.mul(t_max, widen));
         if live == 0 {
             continue;
         }
