@@ -734,7 +734,7 @@ mod tests {
     /// none; in between each share lies strictly between, and the unsplit tests are a part
     /// of the filter's.
     #[test]
-    fn the_tally_splits_node_tests_by_where_they_are_made() {
+    fn the_tally_splits_node_and_triangle_tests_by_where_they_are_made() {
         let scene = cornell_spheres(2000).to_scene();
         let bvh = Bvh::build(&scene.positions);
         let rays = hard_rays(&scene, 4096, 7);
