@@ -35,6 +35,19 @@ pub struct Bsdf {
     force_ggx: bool,
 }
 
+/// What a [`Bsdf`] computes of an outgoing direction alone ([`Bsdf::outgoing`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Outgoing {
+    /// The outgoing direction (local frame).
+    wo: Vec3,
+    /// The diffuse layer's Fresnel term `F_d(n·v)`.
+    fd: f32,
+    /// The probability of sampling the specular lobe.
+    spec_prob: f32,
+    /// Smith's Λ(wo), where a GGX term is evaluated (else zero).
+    lambda: f32,
+}
+
 /// A sampled direction with its BSDF value and pdf.
 #[derive(Clone, Copy, Debug)]
 pub struct BsdfSample {
@@ -111,12 +124,9 @@ impl Bsdf {
         0.5 * (-1.0 + (1.0 + self.alpha * self.alpha * tan2).sqrt())
     }
 
-    fn g1(&self, w: Vec3) -> f32 {
-        1.0 / (1.0 + self.lambda(w))
-    }
-
-    /// Probability of sampling the specular lobe for outgoing direction `wo`.
-    fn spec_prob(&self, wo: Vec3) -> f32 {
+    /// Probability of sampling the specular lobe for outgoing direction `wo`, given `fd`, the
+    /// diffuse layer's Fresnel term there.
+    fn spec_prob_with(&self, wo: Vec3, fd: f32) -> f32 {
         if !self.has_diffuse {
             return 1.0;
         }
@@ -124,7 +134,7 @@ impl Bsdf {
             return 0.0;
         }
         let s = luminance(schlick(self.f0, self.f90, wo.z));
-        let d = luminance(self.diffuse) * (1.0 - self.dielectric_fresnel(wo.z));
+        let d = luminance(self.diffuse) * (1.0 - fd);
         (s / (s + d)).clamp(0.05, 0.95)
     }
 
@@ -134,53 +144,81 @@ impl Bsdf {
 
     /// The BSDF value for outgoing `wo` and incident `wi` (both local; zero below the surface).
     pub fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
-        if wo.z <= 0.0 || wi.z <= 0.0 {
-            return Vec3::ZERO;
-        }
-        let h = (wo + wi).normalize();
-        if !h.is_finite() {
-            return Vec3::ZERO;
-        }
-        let vh = wo.dot(h).max(0.0);
-        let spec = if self.has_specular || self.force_ggx {
-            schlick(self.f0, self.f90, vh)
-                * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))))
-        } else {
-            Vec3::ZERO
-        };
-        let diff = if self.has_diffuse {
-            self.diffuse * ((1.0 - self.dielectric_fresnel(wo.z)) / PI)
-        } else {
-            Vec3::ZERO
-        };
-        spec + diff
+        self.eval_pdf(&self.outgoing(wo), wi).0
     }
 
     /// The pdf with which [`Bsdf::sample`] returns `wi` for `wo`.
     pub fn pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
+        self.eval_pdf(&self.outgoing(wo), wi).1
+    }
+
+    /// The terms of this BSDF that depend on the outgoing direction `wo` alone, for
+    /// [`Bsdf::eval_pdf`] and [`Bsdf::sample_from`]: a shading point computes them once
+    /// instead of in each evaluation.
+    pub fn outgoing(&self, wo: Vec3) -> Outgoing {
+        let fd = self.dielectric_fresnel(wo.z);
+        let spec_prob = self.spec_prob_with(wo, fd);
+        let ggx = self.has_specular || self.force_ggx || spec_prob != 0.0;
+        Outgoing {
+            wo,
+            fd,
+            spec_prob,
+            lambda: if ggx { self.lambda(wo) } else { 0.0 },
+        }
+    }
+
+    /// [`Bsdf::eval`] and [`Bsdf::pdf`] of `wi` for `out`'s outgoing direction, the same bits
+    /// as the two calls, sharing what both compute (the half vector, D, Λ(wo), the diffuse
+    /// layer's Fresnel term, the lobe probability).
+    pub fn eval_pdf(&self, out: &Outgoing, wi: Vec3) -> (Vec3, f32) {
+        let wo = out.wo;
         if wo.z <= 0.0 || wi.z <= 0.0 {
-            return 0.0;
+            return (Vec3::ZERO, 0.0);
         }
         let h = (wo + wi).normalize();
         if !h.is_finite() {
-            return 0.0;
+            return (Vec3::ZERO, 0.0);
         }
-        let ps = self.spec_prob(wo);
-        if ps == 0.0 && !self.force_ggx {
+        let ps = out.spec_prob;
+        let eval_ggx = self.has_specular || self.force_ggx;
+        let pdf_ggx = ps != 0.0 || self.force_ggx;
+        let d = if eval_ggx || pdf_ggx { self.d(h) } else { 0.0 };
+        let spec = if eval_ggx {
+            let vh = wo.dot(h).max(0.0);
+            schlick(self.f0, self.f90, vh)
+                * (d / (4.0 * wo.z * wi.z * (1.0 + out.lambda + self.lambda(wi))))
+        } else {
+            Vec3::ZERO
+        };
+        let diff = if self.has_diffuse {
+            self.diffuse * ((1.0 - out.fd) / PI)
+        } else {
+            Vec3::ZERO
+        };
+        let pdf = if pdf_ggx {
+            // Visible-normal pdf of h, mapped through reflection: D_wo(h) / (4 wo·h).
+            let g1 = 1.0 / (1.0 + out.lambda);
+            let spec_pdf = g1 * d / (4.0 * wo.z);
+            ps * spec_pdf + (1.0 - ps) * cosine_hemisphere_pdf(wi.z)
+        } else {
             // No GGX lobe is ever sampled: no GGX term to evaluate.
-            return cosine_hemisphere_pdf(wi.z);
-        }
-        // Visible-normal pdf of h, mapped through reflection: D_wo(h) / (4 wo·h).
-        let spec_pdf = self.g1(wo) * self.d(h) / (4.0 * wo.z);
-        ps * spec_pdf + (1.0 - ps) * cosine_hemisphere_pdf(wi.z)
+            cosine_hemisphere_pdf(wi.z)
+        };
+        (spec + diff, pdf)
     }
 
     /// Samples an incident direction for `wo` with three uniform numbers (lobe, then 2-D).
     pub fn sample(&self, wo: Vec3, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
+        self.sample_from(&self.outgoing(wo), u_lobe, u)
+    }
+
+    /// [`Bsdf::sample`] for `out`'s outgoing direction.
+    pub fn sample_from(&self, out: &Outgoing, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
+        let wo = out.wo;
         if wo.z <= 0.0 {
             return None;
         }
-        let wi = if u_lobe < self.spec_prob(wo) {
+        let wi = if u_lobe < out.spec_prob {
             let h = self.sample_visible_normal(wo, u);
             let wi = 2.0 * wo.dot(h) * h - wo;
             if wi.z <= 0.0 {
@@ -190,15 +228,11 @@ impl Bsdf {
         } else {
             cosine_hemisphere(u)
         };
-        let pdf = self.pdf(wo, wi);
+        let (f, pdf) = self.eval_pdf(out, wi);
         if !pdf.is_finite() || pdf <= 0.0 {
             return None;
         }
-        Some(BsdfSample {
-            wi,
-            f: self.eval(wo, wi),
-            pdf,
-        })
+        Some(BsdfSample { wi, f, pdf })
     }
 
     /// Heitz 2018: a microfacet normal distributed as GGX's visible normals from `wo`.
@@ -228,7 +262,63 @@ mod tests {
     use crate::sampling::spherical_direction;
 
     const THETA_BINS: usize = 32;
+
     const PHI_BINS: usize = 32;
+
+    impl Bsdf {
+        /// [`Bsdf::spec_prob_with`] of `wo`'s own Fresnel term.
+        fn spec_prob(&self, wo: Vec3) -> f32 {
+            self.spec_prob_with(wo, self.dielectric_fresnel(wo.z))
+        }
+
+        fn g1(&self, w: Vec3) -> f32 {
+            1.0 / (1.0 + self.lambda(w))
+        }
+
+        /// [`Bsdf::eval`] as it was written before it shared its terms with the pdf: each term
+        /// computed where it is used.
+        fn reference_eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+            if wo.z <= 0.0 || wi.z <= 0.0 {
+                return Vec3::ZERO;
+            }
+            let h = (wo + wi).normalize();
+            if !h.is_finite() {
+                return Vec3::ZERO;
+            }
+            let vh = wo.dot(h).max(0.0);
+            let spec = if self.has_specular || self.force_ggx {
+                schlick(self.f0, self.f90, vh)
+                    * (self.d(h) / (4.0 * wo.z * wi.z * (1.0 + self.lambda(wo) + self.lambda(wi))))
+            } else {
+                Vec3::ZERO
+            };
+            let diff = if self.has_diffuse {
+                self.diffuse * ((1.0 - self.dielectric_fresnel(wo.z)) / PI)
+            } else {
+                Vec3::ZERO
+            };
+            spec + diff
+        }
+
+        /// [`Bsdf::pdf`] as it was written before it shared its terms with the value.
+        fn reference_pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
+            if wo.z <= 0.0 || wi.z <= 0.0 {
+                return 0.0;
+            }
+            let h = (wo + wi).normalize();
+            if !h.is_finite() {
+                return 0.0;
+            }
+            let ps = self.spec_prob(wo);
+            if ps == 0.0 && !self.force_ggx {
+                // No GGX lobe is ever sampled: no GGX term to evaluate.
+                return cosine_hemisphere_pdf(wi.z);
+            }
+            // Visible-normal pdf of h, mapped through reflection: D_wo(h) / (4 wo·h).
+            let spec_pdf = self.g1(wo) * self.d(h) / (4.0 * wo.z);
+            ps * spec_pdf + (1.0 - ps) * cosine_hemisphere_pdf(wi.z)
+        }
+    }
 
     fn surface(base: f32, metallic: f32, roughness: f32) -> SurfacePoint {
         SurfacePoint {
@@ -403,6 +493,60 @@ mod tests {
             );
             assert!((bsdf.pdf(wo, wi) - wi.z / PI).abs() < 1e-6);
         }
+    }
+
+    /// The shared-term evaluation gives the same bits as each term computed where it is
+    /// used (the form before): value and pdf of light samples and of sampled directions,
+    /// over materials from black to white, dielectric to metal, smooth to rough, without a
+    /// specular layer, with GGX forced, and directions grazing or below the surface.
+    #[test]
+    fn shared_terms_give_the_bits_of_each_term_computed_alone() {
+        use std::f32::consts::TAU;
+        let mut compared = 0;
+        for (m, &(base, metallic, roughness, specular)) in [
+            (0.0, 0.0, 0.5, 1.0),
+            (0.7, 0.0, 0.0, 1.0),
+            (0.7, 0.3, 0.4, 1.0),
+            (0.9, 1.0, 0.05, 1.0),
+            (0.5, 0.0, 1.0, 0.0),
+            (1.0, 0.5, 0.8, 0.3),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let surface = SurfacePoint {
+                specular,
+                ..surface(base, metallic, roughness)
+            };
+            for bsdf in [Bsdf::new(&surface), Bsdf::new(&surface).forcing_ggx()] {
+                for i in 0..2000u32 {
+                    let [a, b, c] = r2(i + 7919 * m as u32);
+                    // cos θ from -0.1 to 1: some below the surface
+                    let wo = spherical_direction(1.1 * a - 0.1, TAU * b);
+                    let wi =
+                        spherical_direction(1.1 * c - 0.1, TAU * hash_uniform(u64::from(i), 3));
+                    let out = bsdf.outgoing(wo);
+                    let (f, pdf) = bsdf.eval_pdf(&out, wi);
+                    let (rf, rpdf) = (bsdf.reference_eval(wo, wi), bsdf.reference_pdf(wo, wi));
+                    assert_eq!(
+                        f.to_array().map(f32::to_bits),
+                        rf.to_array().map(f32::to_bits)
+                    );
+                    assert_eq!(pdf.to_bits(), rpdf.to_bits(), "{wo} {wi}");
+                    let u = [hash_uniform(u64::from(i), 4), hash_uniform(u64::from(i), 5)];
+                    if let Some(s) = bsdf.sample(wo, a, u) {
+                        let rf = bsdf.reference_eval(wo, s.wi);
+                        assert_eq!(
+                            s.f.to_array().map(f32::to_bits),
+                            rf.to_array().map(f32::to_bits)
+                        );
+                        assert_eq!(s.pdf.to_bits(), bsdf.reference_pdf(wo, s.wi).to_bits());
+                        compared += 1;
+                    }
+                }
+            }
+        }
+        assert!(compared > 10_000, "only {compared} samples compared");
     }
 
     #[test]

@@ -227,6 +227,7 @@ impl ShadingContext<'_> {
                 .texture_count(),
         );
         let wo = frame.to_local(wo_world);
+        let out = bsdf.outgoing(wo);
         let key = state.key;
 
         let mut result = ShadeResult::default();
@@ -241,11 +242,12 @@ impl ShadingContext<'_> {
         let mut shadow_skipped = sampled.is_none() && !self.lights.is_empty();
         if let Some(ls) = sampled {
             let wi = frame.to_local(ls.wi);
-            let f = bsdf.eval(wo, wi) * wi.z.abs();
+            let (f, bsdf_pdf) = bsdf.eval_pdf(&out, wi);
+            let f = f * wi.z.abs();
             let contribution = if f != Vec3::ZERO && ls.pdf > 0.0 {
                 let weight = match self.light_sampling {
                     _ if ls.is_delta => 1.0,
-                    LightSampling::Mis => power_heuristic(ls.pdf, bsdf.pdf(wo, wi)),
+                    LightSampling::Mis => power_heuristic(ls.pdf, bsdf_pdf),
                     LightSampling::Nee => 1.0,
                     LightSampling::Bsdf => 0.0,
                 };
@@ -264,8 +266,8 @@ impl ShadingContext<'_> {
             state.work.shadow_rays_skipped += 1;
         }
 
-        let Some(s) = bsdf.sample(
-            wo,
+        let Some(s) = bsdf.sample_from(
+            &out,
             key.uniform(depth, dim::LOBE),
             key.uniform2(depth, dim::BSDF_U),
         ) else {
