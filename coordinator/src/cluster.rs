@@ -13,6 +13,7 @@
 //! Clustering only reorders: every input id appears exactly once in the output order.
 
 use glam::{Vec2, Vec3};
+use mem_prefetch::prefetch_read_data;
 use rayon::prelude::*;
 
 use clustrace_common::ray::Ray;
@@ -373,42 +374,67 @@ pub fn cluster(
     let bits = key_bits(params);
     let space = KeySpace::new(lo, hi, params);
     let (min, max) = (params.min_size.max(1), params.max_size.max(1));
-    let key = |id: u32| space.key(&rays[id as usize]);
     if bits <= COUNTING_SORT_MAX_BITS {
-        return count_and_cut(ids, bits, (min, max), key);
+        let keys = map_rays(rays, ids, |ray, _| space.key(ray) as u32);
+        return count_and_cut(ids, &keys, bits, (min, max));
     }
     // A key of at most 32 bits travels with its ray id in one word, `key << 32 | id`: half
     // the bytes of a (key, id) pair for the sort to move.
     if bits <= 32 {
-        sort_and_cut(
-            ids,
-            bits,
-            (min, max),
-            |id| key(id) << 32 | u64::from(id),
-            |&p| p >> 32,
-            |&p| p as u32,
-        )
+        let items = map_rays(rays, ids, |ray, id| space.key(ray) << 32 | u64::from(id));
+        sort_and_cut(items, bits, (min, max), |&p| p >> 32, |&p| p as u32)
     } else {
-        sort_and_cut(ids, bits, (min, max), |id| (key(id), id), |p| p.0, |p| p.1)
+        let items = map_rays(rays, ids, |ray, id| (space.key(ray), id));
+        sort_and_cut(items, bits, (min, max), |p| p.0, |p| p.1)
     }
 }
 
-/// Makes one sort item per id (`make`, in parallel: a pure map, so the result does not
-/// depend on the threads), radix-sorts them by their `key` of `bits` bits and cuts the
-/// sorted keys into clusters of `(min, max)` size.
+/// The fewest rays per task of [`map_rays`].
+const MAP_CHUNK: usize = 4096;
+
+/// How many rays ahead [`map_rays`] asks for a ray.
+const MAP_PREFETCH_AHEAD: usize = 16;
+
+/// `f(ray, id)` of each ray of `ids` (indices into `rays`), in order, computed in parallel
+/// (a pure map, so the result does not depend on the threads). A depth's ids are the paths
+/// still alive, ascending with gaps, so each ray read is likely a cache miss, and computing
+/// each key as its ray arrived kept about one miss in flight: 72 k ids of the 5 M scene's
+/// depth 4 took 6.2 ms on one thread, 86 ns a ray, where a million dense ids took 12 ns a
+/// ray (Zen 5). So where the ids are sparse each ray's computation first asks for the ray a
+/// few ids ahead. Ids that cover more than half of the rays are read nearly in order, which
+/// the hardware's own prefetch serves; there the plain map is kept.
+fn map_rays<T: Send>(rays: &[Ray], ids: &[u32], f: impl Fn(&Ray, u32) -> T + Sync) -> Vec<T> {
+    if ids.len() * 2 >= rays.len() {
+        return ids
+            .par_iter()
+            .with_min_len(MAP_CHUNK)
+            .map(|&id| f(&rays[id as usize], id))
+            .collect();
+    }
+    (0..ids.len())
+        .into_par_iter()
+        .with_min_len(MAP_CHUNK)
+        .map(|k| {
+            if let Some(&ahead) = ids.get(k + MAP_PREFETCH_AHEAD) {
+                let ray = &rays[ahead as usize];
+                // 28 bytes may straddle two cache lines: ask for both ends.
+                prefetch_read_data::<_, 3>(&ray.origin);
+                prefetch_read_data::<_, 3>(&ray.t_max);
+            }
+            f(&rays[ids[k] as usize], ids[k])
+        })
+        .collect()
+}
+
+/// Radix-sorts the sort items `items` by their `key` of `bits` bits and cuts the sorted
+/// keys into clusters of `(min, max)` size.
 fn sort_and_cut<T: Copy + Default + Send>(
-    ids: &[u32],
+    mut items: Vec<T>,
     bits: u32,
     (min, max): (u32, u32),
-    make: impl Fn(u32) -> T + Sync + Send,
     key: impl Fn(&T) -> u64,
     id: impl Fn(&T) -> u32,
 ) -> Clustering {
-    let mut items: Vec<T> = ids
-        .par_iter()
-        .with_min_len(4096)
-        .map(|&i| make(i))
-        .collect();
     radix_sort_by(&mut items, bits, &key);
     let mut runs = Vec::new();
     let mut start = 0;
@@ -424,22 +450,12 @@ fn sort_and_cut<T: Copy + Default + Send>(
     }
 }
 
-/// The counting sort of short keys: each id's key (computed in parallel), a count per key,
-/// and each id written at its key's next place. Stable, so the order is the radix sort's;
-/// the runs of equal keys are the non-zero counts, so the sorted keys are never stored.
-fn count_and_cut(
-    ids: &[u32],
-    bits: u32,
-    (min, max): (u32, u32),
-    key: impl Fn(u32) -> u64 + Sync + Send,
-) -> Clustering {
-    let keys: Vec<u32> = ids
-        .par_iter()
-        .with_min_len(4096)
-        .map(|&i| key(i) as u32)
-        .collect();
+/// The counting sort of short keys (`keys[k]` the key of `ids[k]`): a count per key, and
+/// each id written at its key's next place. Stable, so the order is the radix sort's; the
+/// runs of equal keys are the non-zero counts, so the sorted keys are never stored.
+fn count_and_cut(ids: &[u32], keys: &[u32], bits: u32, (min, max): (u32, u32)) -> Clustering {
     let mut next = vec![0u32; 1 << bits];
-    for &k in &keys {
+    for &k in keys {
         next[k as usize] += 1;
     }
     let runs: Vec<usize> = next
@@ -567,9 +583,9 @@ mod tests {
             assert!(bits <= COUNTING_SORT_MAX_BITS);
             let (lo, hi) = (Vec3::splat(-1.0), Vec3::ONE);
             let space = KeySpace::new(lo, hi, &params);
-            let key = |id: u32| space.key(&rays[id as usize]);
+            let items = ids.iter().map(|&id| (space.key(&rays[id as usize]), id));
             let counted = cluster(&rays, &ids, lo, hi, &params);
-            let radix = sort_and_cut(&ids, bits, (8, 100), |id| (key(id), id), |p| p.0, |p| p.1);
+            let radix = sort_and_cut(items.collect(), bits, (8, 100), |p| p.0, |p| p.1);
             assert_eq!(counted, radix, "{dir_bins} bins, level {origin_level}");
             assert!(counted.clusters.len() > 1);
         }
