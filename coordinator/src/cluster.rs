@@ -564,6 +564,19 @@ mod tests {
         }
     }
 
+    /// Fixed keys of `dir_bins`² direction bins and `8^origin_level` cells, origin first,
+    /// clusters of 8 to 100 rays.
+    fn small_clusters(dir_bins: u32, origin_level: u32) -> ClusterParams {
+        ClusterParams {
+            dir_bins,
+            origin_level,
+            min_size: 8,
+            max_size: 100,
+            auto_size: false,
+            order: KeyOrder::Origin,
+        }
+    }
+
     /// The counting pass gives exactly the radix sort's clustering (the same stable order and
     /// the same clusters), for keys up to the longest it takes.
     #[test]
@@ -571,14 +584,7 @@ mod tests {
         let rays = pseudo_rays(30_000);
         let ids: Vec<u32> = (0..rays.len() as u32).map(|i| i * 7919 % 30_000).collect();
         for (dir_bins, origin_level) in [(1, 0), (3, 1), (16, 2), (64, 1), (4, 4)] {
-            let params = ClusterParams {
-                dir_bins,
-                origin_level,
-                min_size: 8,
-                max_size: 100,
-                auto_size: false,
-                order: KeyOrder::Origin,
-            };
+            let params = small_clusters(dir_bins, origin_level);
             let bits = key_bits(&params);
             assert!(bits <= COUNTING_SORT_MAX_BITS);
             let (lo, hi) = (Vec3::splat(-1.0), Vec3::ONE);
@@ -589,6 +595,35 @@ mod tests {
             assert_eq!(counted, radix, "{dir_bins} bins, level {origin_level}");
             assert!(counted.clusters.len() > 1);
         }
+    }
+
+    /// Ids that cover under half of the rays (a deep depth's) go through the prefetching
+    /// map: the same keys, so the same order and clusters, as the same rays given densely,
+    /// through the counting sort and through the radix sort.
+    #[test]
+    fn sparse_ids_cluster_as_the_same_rays_given_densely() {
+        let rays = pseudo_rays(30_000);
+        let sparse: Vec<u32> = (0..rays.len() as u32).step_by(7).collect();
+        let dense_rays: Vec<Ray> = sparse.iter().map(|&i| rays[i as usize]).collect();
+        let dense_ids: Vec<u32> = (0..dense_rays.len() as u32).collect();
+        let (lo, hi) = (Vec3::splat(-1.0), Vec3::ONE);
+        for (dir_bins, origin_level) in [(16, 2), (64, 4)] {
+            let params = small_clusters(dir_bins, origin_level);
+            let from_sparse = cluster(&rays, &sparse, lo, hi, &params);
+            let from_dense = cluster(&dense_rays, &dense_ids, lo, hi, &params);
+            assert_eq!(from_sparse.clusters, from_dense.clusters);
+            let order: Vec<u32> = from_dense
+                .order
+                .iter()
+                .map(|&k| sparse[k as usize])
+                .collect();
+            assert_eq!(
+                from_sparse.order, order,
+                "{dir_bins} bins, level {origin_level}"
+            );
+            assert!(from_sparse.clusters.len() > 1);
+        }
+        assert!(key_bits(&small_clusters(64, 4)) > COUNTING_SORT_MAX_BITS);
     }
 
     fn check_clustering(rays: &[Ray], ids: &[u32], params: &ClusterParams) {
