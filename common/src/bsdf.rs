@@ -262,7 +262,6 @@ mod tests {
     use crate::sampling::spherical_direction;
 
     const THETA_BINS: usize = 32;
-
     const PHI_BINS: usize = 32;
 
     impl Bsdf {
