@@ -142,16 +142,6 @@ impl Bsdf {
         schlick(Vec3::splat(self.dielectric_f0), self.dielectric_f90, cos).x
     }
 
-    /// The BSDF value for outgoing `wo` and incident `wi` (both local; zero below the surface).
-    pub fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
-        self.eval_pdf(&self.outgoing(wo), wi).0
-    }
-
-    /// The pdf with which [`Bsdf::sample`] returns `wi` for `wo`.
-    pub fn pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
-        self.eval_pdf(&self.outgoing(wo), wi).1
-    }
-
     /// The terms of this BSDF that depend on the outgoing direction `wo` alone, for
     /// [`Bsdf::eval_pdf`] and [`Bsdf::sample_from`]: a shading point computes them once
     /// instead of in each evaluation.
@@ -167,9 +157,10 @@ impl Bsdf {
         }
     }
 
-    /// [`Bsdf::eval`] and [`Bsdf::pdf`] of `wi` for `out`'s outgoing direction, the same bits
-    /// as the two calls, sharing what both compute (the half vector, D, Λ(wo), the diffuse
-    /// layer's Fresnel term, the lobe probability).
+    /// The BSDF value for `out`'s outgoing direction and incident `wi` (both local; zero below
+    /// the surface), and the pdf with which [`Bsdf::sample_from`] returns `wi`: computed
+    /// together, since both need the half vector, D, Λ(wo), the diffuse layer's Fresnel term
+    /// and the lobe probability.
     pub fn eval_pdf(&self, out: &Outgoing, wi: Vec3) -> (Vec3, f32) {
         let wo = out.wo;
         if wo.z <= 0.0 || wi.z <= 0.0 {
@@ -207,12 +198,8 @@ impl Bsdf {
         (spec + diff, pdf)
     }
 
-    /// Samples an incident direction for `wo` with three uniform numbers (lobe, then 2-D).
-    pub fn sample(&self, wo: Vec3, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
-        self.sample_from(&self.outgoing(wo), u_lobe, u)
-    }
-
-    /// [`Bsdf::sample`] for `out`'s outgoing direction.
+    /// Samples an incident direction for `out`'s outgoing direction with three uniform numbers
+    /// (lobe, then 2-D).
     pub fn sample_from(&self, out: &Outgoing, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
         let wo = out.wo;
         if wo.z <= 0.0 {
@@ -265,6 +252,21 @@ mod tests {
     const PHI_BINS: usize = 32;
 
     impl Bsdf {
+        /// The value for outgoing `wo` and incident `wi`, as a shading point computes it.
+        fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+            self.eval_pdf(&self.outgoing(wo), wi).0
+        }
+
+        /// The pdf with which [`Bsdf::sample`] returns `wi` for `wo`.
+        fn pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
+            self.eval_pdf(&self.outgoing(wo), wi).1
+        }
+
+        /// [`Bsdf::sample_from`] for outgoing direction `wo`.
+        fn sample(&self, wo: Vec3, u_lobe: f32, u: [f32; 2]) -> Option<BsdfSample> {
+            self.sample_from(&self.outgoing(wo), u_lobe, u)
+        }
+
         /// [`Bsdf::spec_prob_with`] of `wo`'s own Fresnel term.
         fn spec_prob(&self, wo: Vec3) -> f32 {
             self.spec_prob_with(wo, self.dielectric_fresnel(wo.z))
@@ -274,7 +276,7 @@ mod tests {
             1.0 / (1.0 + self.lambda(w))
         }
 
-        /// [`Bsdf::eval`] as it was written before it shared its terms with the pdf: each term
+        /// The value as it was computed before it shared its terms with the pdf: each term
         /// computed where it is used.
         fn reference_eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
             if wo.z <= 0.0 || wi.z <= 0.0 {
@@ -299,7 +301,7 @@ mod tests {
             spec + diff
         }
 
-        /// [`Bsdf::pdf`] as it was written before it shared its terms with the value.
+        /// The pdf as it was computed before it shared its terms with the value.
         fn reference_pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
             if wo.z <= 0.0 || wi.z <= 0.0 {
                 return 0.0;
