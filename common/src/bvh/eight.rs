@@ -19,7 +19,7 @@ use pulp::x86::V3;
 
 use super::stream::{self, Nears, StreamScratch, StreamTree};
 use super::wide::{Node4, PreparedRay, WIDEN};
-use super::{Bvh, TraceCounters, Tree, interleaved, reported};
+use super::{Bvh, Slices, TraceCounters, Tree, interleaved, reported};
 use crate::ray::{Hit, Ray};
 
 /// An eight-wide node (four cache lines), its boxes stored lane by lane.
@@ -199,7 +199,7 @@ impl Bvh {
         job: Job<'_>,
     ) {
         let tree = Eight {
-            bvh: self,
+            bvh: self.slices(),
             nodes: &e.nodes,
             simd: e.simd,
         };
@@ -265,13 +265,13 @@ impl pulp::NullaryFnOnce for EightRun<'_> {
 /// shares, and the AVX2 token its test runs with.
 #[derive(Clone, Copy)]
 struct Eight<'a> {
-    bvh: &'a Bvh,
+    bvh: Slices<'a>,
     nodes: &'a [Node8],
     simd: V3,
 }
 
 impl Eight<'_> {
-    /// [`Bvh::prefetch`] for the eight-wide tree: an inner node's four cache lines.
+    /// [`Slices::prefetch`] for the eight-wide tree: an inner node's four cache lines.
     #[inline(always)]
     fn prefetch(&self, (child, count): (u32, u16)) {
         use mem_prefetch::prefetch_read_data;
@@ -325,7 +325,7 @@ impl Tree<8> for Eight<'_> {
     type Node = Node8;
 
     #[inline(always)]
-    fn bvh(&self) -> &Bvh {
+    fn leaves(&self) -> Slices<'_> {
         self.bvh
     }
 

@@ -70,6 +70,16 @@ pub struct Bvh {
     blocks: HugeSlice<LeafTris>,
 }
 
+/// A [`Bvh`]'s nodes and leaf blocks as plain slices, taken once per traversal call, which
+/// every traversal runs over. Reached through [`HugeSlice`] at each visit, they cost a
+/// branch on where the array lives and a checked cast each time: 4 % of a stream's
+/// instructions on the 5 M-triangle benchmark scene's depth-2 rays (callgrind, AVX2).
+#[derive(Clone, Copy)]
+pub(crate) struct Slices<'a> {
+    nodes: &'a [Node4],
+    blocks: &'a [LeafTris],
+}
+
 /// Four triangle slots, lane by lane, as the four-wide triangle test reads them
 /// (`ShearedRay::intersect4`): per vertex and axis the four triangles' coordinates, and
 /// beside them their indices in the scene, so that a hit needs no second fetch (a separate
@@ -296,7 +306,8 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        interleaved(self, rays, ids, counters, at_once, false, |k, best| {
+        let tree = self.slices();
+        interleaved(&tree, rays, ids, counters, at_once, false, |k, best| {
             out[k] = reported(best);
         });
     }
@@ -311,7 +322,8 @@ impl Bvh {
         counters: &mut TraceCounters,
         at_once: usize,
     ) {
-        interleaved(self, rays, ids, counters, at_once, true, |k, best| {
+        let tree = self.slices();
+        interleaved(&tree, rays, ids, counters, at_once, true, |k, best| {
             out[k] = best.is_hit();
         });
     }
@@ -333,11 +345,20 @@ impl Bvh {
         let mut d = Descent::new();
         d.start(0);
         let pr = PreparedRay::new(ray);
-        while step(self, &pr, &mut d, counters, &stop, best) {}
+        while step(&self.slices(), &pr, &mut d, counters, &stop, best) {}
+    }
+
+    /// The nodes and leaf blocks as plain slices.
+    #[inline(always)]
+    pub(crate) fn slices(&self) -> Slices<'_> {
+        Slices {
+            nodes: &self.nodes,
+            blocks: &self.blocks,
+        }
     }
 }
 
-impl Bvh {
+impl Slices<'_> {
     /// Tests `pr` against the leaf `(first slot, triangle count)`, improving `best` (ties
     /// to the smallest primitive id); true as soon as `stop(best, prim)` ends the traversal
     /// after a hit. Every traversal tests its leaves through this.
@@ -417,8 +438,8 @@ impl Bvh {
 /// this.
 trait Tree<const N: usize>: Sized {
     type Node;
-    /// The BVH whose leaves (triangles) the tree's leaf lanes name.
-    fn bvh(&self) -> &Bvh;
+    /// The BVH arrays whose leaves (triangles) the tree's leaf lanes name.
+    fn leaves(&self) -> Slices<'_>;
     fn is_empty(&self) -> bool;
     /// Inner node `index` (the root is 0).
     fn node(&self, index: u32) -> &Self::Node;
@@ -429,16 +450,16 @@ trait Tree<const N: usize>: Sized {
     /// The node test: which of `node`'s children `pr` enters within `[0, t_max]` (bit per
     /// lane), and each lane's entry distance.
     fn enter(&self, pr: &PreparedRay, node: &Self::Node, t_max: f32) -> (u32, [f32; N]);
-    /// Asks for the subtree `(child, leaf count)` ahead of its visit ([`Bvh::prefetch`]).
+    /// Asks for the subtree `(child, leaf count)` ahead of its visit ([`Slices::prefetch`]).
     fn prefetch(&self, subtree: (u32, u16));
 }
 
-impl Tree<4> for Bvh {
+impl Tree<4> for Slices<'_> {
     type Node = Node4;
 
     #[inline(always)]
-    fn bvh(&self) -> &Bvh {
-        self
+    fn leaves(&self) -> Slices<'_> {
+        *self
     }
 
     #[inline(always)]
@@ -469,7 +490,7 @@ impl Tree<4> for Bvh {
 
     #[inline(always)]
     fn prefetch(&self, subtree: (u32, u16)) {
-        Bvh::prefetch(self, subtree);
+        Slices::prefetch(self, subtree);
     }
 }
 
@@ -488,7 +509,7 @@ fn step<const N: usize, T: Tree<N>>(
 ) -> bool {
     let (child, count) = d.current;
     if count > 0 {
-        if tree.bvh().leaf(pr, (child, count), counters, stop, best) {
+        if tree.leaves().leaf(pr, (child, count), counters, stop, best) {
             return false;
         }
     } else {
@@ -774,10 +795,15 @@ mod tests {
                     let pr = PreparedRay::new(&ray);
                     let leaf = (first as u32, count as u16);
                     let mut best = unfound(&ray);
-                    assert!(!bvh.leaf(&pr, leaf, &mut counters, |_, _| false, &mut best));
+                    assert!(
+                        !bvh.slices()
+                            .leaf(&pr, leaf, &mut counters, |_, _| false, &mut best)
+                    );
                     assert_eq!(best, expected, "slots {first}+{count}, ray {i}");
                     let mut any = unfound(&ray);
-                    let stopped = bvh.leaf(&pr, leaf, &mut counters, |_, _| true, &mut any);
+                    let stopped =
+                        bvh.slices()
+                            .leaf(&pr, leaf, &mut counters, |_, _| true, &mut any);
                     assert_eq!(stopped, expected.is_hit(), "slots {first}+{count}, ray {i}");
                     found += usize::from(expected.is_hit());
                     tests += 2 * count as u64;

@@ -46,7 +46,8 @@ use pulp::x86::{V3, V4};
 #[cfg(target_arch = "x86_64")]
 use super::wide_avx::{self, Node4x2};
 use super::{
-    Bvh, Descent, Node4, PreparedRay, TraceCounters, Tree, WIDEN, reported, step, unfound, wide,
+    Bvh, Descent, Node4, PreparedRay, Slices, TraceCounters, Tree, WIDEN, reported, step, unfound,
+    wide,
 };
 use crate::ray::{Hit, Ray};
 
@@ -153,7 +154,7 @@ pub(super) trait StreamTree<const N: usize>: Tree<N> {
     fn nears_mut(nears: &mut Nears) -> &mut Vec<[f32; N]>;
 }
 
-impl StreamTree<4> for Bvh {
+impl StreamTree<4> for Slices<'_> {
     #[inline(always)]
     fn centre_dot(node: &Node4, d: Vec3) -> [f32; 4] {
         node.centre_dot(d).to_array()
@@ -211,7 +212,7 @@ pub const SOLO_BELOW: usize = 8;
 
 /// The default [`StreamScratch::interleave`], and the number of rays per-ray traversal
 /// advances at once (`trace.rs`). Descents advanced in turn overlap their cache misses, and
-/// since each descent prefetches its next node (`Bvh::prefetch`) more of them pay: on 1 M
+/// since each descent prefetches its next node (`Slices::prefetch`) more of them pay: on 1 M
 /// depth-1 rays of the 5 M-triangle benchmark scene, one thread, per-ray traversal 8 at once
 /// traced 1.16-1.24 M rays/s in four runs where 4 at once traced 0.76-1.10, and streams
 /// 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4 (`bench --rays-only`,
@@ -242,7 +243,7 @@ impl StreamScratch {
     /// the list; zero for a ray no longer live) and returns the lanes entered by any.
     fn filter(
         &mut self,
-        bvh: &Bvh,
+        tree: &Slices,
         node: &Node4,
         list: Range<usize>,
         counters: &mut TraceCounters,
@@ -253,7 +254,7 @@ impl StreamScratch {
             at_least(&mut self.nears.four, list.len(), [0.0; 4]);
             return simd.vectorize(|| self.filter_pairs(simd, node, list, counters));
         }
-        self.filter_each(bvh, node, list, counters)
+        self.filter_each(tree, node, list, counters)
     }
 
     /// Filters the rays of arena entries `list` through `tree`'s `node` one at a time, by
@@ -450,17 +451,18 @@ impl Bvh {
         s: &mut StreamScratch,
         any_hit: bool,
     ) {
+        let tree = self.slices();
         #[cfg(target_arch = "x86_64")]
         match s.lane_unit() {
             Some(LaneUnit::Sixteen(simd)) => {
-                return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+                return lanes::stream(simd, &tree, rays, ids, counters, s, any_hit);
             }
             Some(LaneUnit::Eight(simd)) => {
-                return lanes::stream(simd, self, rays, ids, counters, s, any_hit);
+                return lanes::stream(simd, &tree, rays, ids, counters, s, any_hit);
             }
             None => {}
         }
-        stream(self, rays, ids, counters, s, any_hit);
+        stream(&tree, rays, ids, counters, s, any_hit);
     }
 }
 
@@ -591,7 +593,7 @@ fn leaf<const N: usize, T: StreamTree<N>>(
     s.tally.leaf_tri_tests += u64::from(subtree.1);
     let best = &mut s.best[i];
     if tree
-        .bvh()
+        .leaves()
         .leaf(&s.prepared[i], subtree, counters, |_, _| any_hit, best)
     {
         best.t = FINISHED;

@@ -134,7 +134,8 @@ impl Bvh {
                     continue;
                 }
                 if count > 0 {
-                    self.leaf(&pr, (child, count), counters, |_, _| false, b);
+                    self.slices()
+                        .leaf(&pr, (child, count), counters, |_, _| false, b);
                     continue;
                 }
                 if treelets.root_of[child as usize].is_some() {
@@ -219,7 +220,15 @@ impl Bvh {
             }
         };
         let mut best = best;
-        in_turn(self, at_once, counters, false, &mut best, begin, merge);
+        in_turn(
+            &self.slices(),
+            at_once,
+            counters,
+            false,
+            &mut best,
+            begin,
+            merge,
+        );
     }
 }
 

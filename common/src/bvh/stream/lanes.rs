@@ -25,7 +25,7 @@ use pulp::{Simd, WithSimd, cast};
 
 use super::{StreamScratch, StreamTree, advance, hand_off, prepare, unsplit};
 use crate::bvh::wide::{self, Node4, WIDEN};
-use crate::bvh::{Bvh, TraceCounters, Tree};
+use crate::bvh::{Slices, TraceCounters, Tree};
 use crate::ray::Ray;
 
 /// How many rays the widest vector holds, and so how far beyond a list every column reaches.
@@ -285,7 +285,7 @@ pub(in crate::bvh) fn token() -> Option<V4> {
 /// at its first hit. The same hits as [`super::stream`].
 pub(in crate::bvh) fn stream<S: Lanes>(
     simd: S,
-    bvh: &Bvh,
+    bvh: &Slices,
     rays: &[Ray],
     ids: &[u32],
     counters: &mut TraceCounters,
@@ -309,7 +309,7 @@ pub(in crate::bvh) fn stream<S: Lanes>(
 /// The arguments of [`stream`], run inside `vectorize`.
 struct Run<'a, S> {
     simd: S,
-    bvh: &'a Bvh,
+    bvh: &'a Slices<'a>,
     rays: &'a [Ray],
     ids: &'a [u32],
     counters: &'a mut TraceCounters,
@@ -398,7 +398,7 @@ impl<S: Lanes> Run<'_, S> {
 #[inline(always)]
 fn filter<S: Lanes>(
     simd: S,
-    bvh: &Bvh,
+    bvh: &Slices,
     s: &mut StreamScratch,
     node: &Node4,
     list: std::ops::Range<usize>,
@@ -406,7 +406,7 @@ fn filter<S: Lanes>(
     counters: &mut TraceCounters,
 ) {
     let cols = &mut s.columns;
-    let (order, m) = wide::lanes_by(node.valid, Bvh::centre_dot(node, mean).map(|c| -c));
+    let (order, m) = wide::lanes_by(node.valid, Slices::centre_dot(node, mean).map(|c| -c));
     // The region of the child of rank r: `len + MAX_LANES` entries from `end + r·stride`.
     let (end, stride) = (list.end, list.len() + MAX_LANES);
     cols.at_least(end + m * stride);
@@ -464,7 +464,7 @@ fn filter<S: Lanes>(
     }
     before = counters.node_tests - before;
     let mut entered = 0;
-    let (children, counts) = Bvh::lanes(node);
+    let (children, counts) = Slices::lanes(node);
     for (rank, &lane) in order[..m].iter().enumerate() {
         if filled[rank] == 0 {
             continue;
@@ -484,8 +484,8 @@ fn filter<S: Lanes>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bvh::hard_rays;
     use crate::bvh::stream::StreamTally;
+    use crate::bvh::{Bvh, hard_rays};
     use crate::procedural::cornell_spheres;
     use crate::ray::Hit;
 
