@@ -204,6 +204,8 @@ pub(super) struct PreparedRay {
     pub(super) inv_dir: [Vec4; 3],
     /// Axes along which the direction is zero.
     pub(super) parallel: [bool; 3],
+    /// Whether the direction is nonzero along every axis (no `parallel` axis).
+    pub(super) all_axes: bool,
     pub sheared: ShearedRay,
 }
 
@@ -219,6 +221,7 @@ impl PreparedRay {
             origin: [Vec4::splat(o.x), Vec4::splat(o.y), Vec4::splat(o.z)],
             inv_dir: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
             parallel: [d.x == 0.0, d.y == 0.0, d.z == 0.0],
+            all_axes: d.x != 0.0 && d.y != 0.0 && d.z != 0.0,
             sheared: ShearedRay::new(ray),
         }
     }
@@ -237,19 +240,33 @@ impl PreparedRay {
         let widen = Vec4::splat(WIDEN);
         let mut t0 = Vec4::ZERO;
         let mut t1 = Vec4::splat(t_max);
-        let mut outside = BVec4A::splat(false);
-        for axis in 0..3 {
+        // Narrows the interval to the slabs of `axis`.
+        let mut slab = |axis: usize| {
             let o = self.origin[axis];
-            if self.parallel[axis] {
-                outside |= o.cmplt(node.min[axis]) | o.cmpgt(node.max[axis]);
-                continue;
-            }
             let a = (node.min[axis] - o) * self.inv_dir[axis];
             let b = (node.max[axis] - o) * self.inv_dir[axis];
             let near = lesser(b, a);
             let far = greater(a, b) * widen;
             t0 = greater(near, t0);
             t1 = lesser(far, t1);
+        };
+        let mut outside = BVec4A::splat(false);
+        if self.all_axes {
+            // Without a branch per axis, the three slabs are straight-line code: in a
+            // stream's descents, which run from the cache, the loop's branches were a tenth
+            // of a node visit's instructions.
+            slab(0);
+            slab(1);
+            slab(2);
+        } else {
+            for axis in 0..3 {
+                if self.parallel[axis] {
+                    let o = self.origin[axis];
+                    outside |= o.cmplt(node.min[axis]) | o.cmpgt(node.max[axis]);
+                } else {
+                    slab(axis);
+                }
+            }
         }
         // The best distance itself is widened too: a hit exactly at `t_max` is kept.
         let entered = t0.cmple(t1 * widen) & !outside;

@@ -58,7 +58,7 @@ impl PreparedRay {
     /// Whether the eight-lane test may take this ray: it moves along every axis.
     #[inline(always)]
     pub fn pairs(&self) -> bool {
-        !self.parallel.iter().any(|&p| p)
+        self.all_axes
     }
 
     /// [`PreparedRay::enter4`] of `self` (within `t_self`) and of `other` (within
