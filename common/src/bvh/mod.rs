@@ -386,6 +386,9 @@ impl Slices<'_> {
             );
             let valid = (1u32 << hi) - (1u32 << lo);
             let (mut hits, t, b1, b2) = pr.sheared.intersect4(&block.v, valid, best.t);
+            // Arrays, not `Vec4`s: glam indexes a `Vec4` through a jump table on the lane,
+            // an indirect branch per hit that the lane's variety makes hard to predict.
+            let (t, b1, b2) = (t.to_array(), b1.to_array(), b2.to_array());
             while hits != 0 {
                 let lane = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
