@@ -72,6 +72,8 @@ pub struct StreamScratch {
     descents: Vec<Descent>,
     /// The ray (index into `prepared` and `best`) of each descent, or `None` when it is free.
     slot_rays: Vec<Option<u32>>,
+    /// The free descent slots, so that a hand-off finds one without scanning them all.
+    free_slots: Vec<u32>,
     /// Below this many rays in a subtree the stream hands each of them to per-ray traversal.
     pub solo_below: usize,
     /// How many handed-over rays descend at once, one node each in turn, so that their
@@ -357,6 +359,7 @@ impl Default for StreamScratch {
             stack: Vec::new(),
             descents: Vec::new(),
             slot_rays: Vec::new(),
+            free_slots: Vec::new(),
             solo_below: SOLO_BELOW,
             interleave: INTERLEAVE,
             pair_filter: true,
@@ -573,6 +576,9 @@ fn prepare<const N: usize, T: StreamTree<N>>(
     let slots = s.interleave.max(1);
     s.slot_rays.clear();
     s.slot_rays.resize(slots, None);
+    // Slot 0 is taken first.
+    s.free_slots.clear();
+    s.free_slots.extend((0..slots as u32).rev());
     s.descents
         .resize_with(slots.max(s.descents.len()), Descent::new);
     Some(mean)
@@ -611,8 +617,8 @@ fn hand_off<const N: usize, T: StreamTree<N>>(
     child: u32,
     i: usize,
 ) {
-    let slot = match s.slot_rays.iter().position(Option::is_none) {
-        Some(free) => free,
+    let slot = match s.free_slots.pop() {
+        Some(free) => free as usize,
         None => advance(tree, s, counters, any_hit, true),
     };
     s.descents[slot].start(child);
@@ -633,9 +639,10 @@ fn unsplit(s: &mut StreamScratch, tests: u64, entered: u32) {
 }
 
 /// Advances the handed-over descents in turn, one node or leaf each, until one ends
-/// (`until_one`; its slot is returned) or until all have. A ray may be in a descent while
-/// the stream, or another of its descents, tests it elsewhere: each reads and improves the
-/// same best hit, and the exact tests make the closest hit independent of that order.
+/// (`until_one`; a free slot is returned, taken from the free list) or until all have (0 is
+/// returned). A ray may be in a descent while the stream, or another of its descents, tests
+/// it elsewhere: each reads and improves the same best hit, and the exact tests make the
+/// closest hit independent of that order.
 #[inline(always)]
 fn advance<const N: usize, T: StreamTree<N>>(
     tree: &T,
@@ -645,7 +652,7 @@ fn advance<const N: usize, T: StreamTree<N>>(
     until_one: bool,
 ) -> usize {
     loop {
-        let (mut freed, mut busy) = (None, false);
+        let mut busy = false;
         for (slot, (ray, d)) in s.slot_rays.iter_mut().zip(&mut s.descents).enumerate() {
             let Some(i) = *ray else {
                 continue;
@@ -659,12 +666,13 @@ fn advance<const N: usize, T: StreamTree<N>>(
                 best.t = FINISHED;
             }
             *ray = None;
-            freed = Some(slot);
+            s.free_slots.push(slot as u32);
         }
-        match freed {
-            Some(slot) if until_one => return slot,
-            _ if !busy => return freed.unwrap_or(0),
-            _ => {}
+        if until_one && let Some(slot) = s.free_slots.pop() {
+            return slot as usize;
+        }
+        if !busy {
+            return 0;
         }
     }
 }
