@@ -439,8 +439,9 @@ fn filter<S: Lanes>(
             let mut t0 = simd.splat(0.0);
             let mut t1 = t_max;
             for axis in 0..3 {
-                let lo = simd.splat(node.min[axis][lane]);
-                let hi = simd.splat(node.max[axis][lane]);
+                // Through the arrays: glam indexes a `Vec4` through a jump table on the lane.
+                let lo = simd.splat(node.min[axis].as_ref()[lane]);
+                let hi = simd.splat(node.max[axis].as_ref()[lane]);
                 let a = simd.mul(simd.sub(lo, o[axis]), inv[axis]);
                 let b = simd.mul(simd.sub(hi, o[axis]), inv[axis]);
                 let near = simd.min(b, a);
