@@ -38,6 +38,8 @@ impl ShearedRay {
         };
         let mut kx = (kz + 1) % 3;
         let mut ky = (kx + 1) % 3;
+        // An array, not a `Vec3`: glam indexes a `Vec3` through a jump table.
+        let d = d.to_array();
         if d[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
