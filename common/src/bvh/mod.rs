@@ -126,7 +126,9 @@ fn blocks_of(first: usize, count: u16) -> std::ops::Range<usize> {
 }
 
 /// The traversal stack: (child, leaf count, entry distance) triples, on the machine stack up
-/// to 128 deep, spilling to the heap only for deeper trees.
+/// to 128 deep, spilling to the heap only for deeper trees. Entries spill only while the
+/// fixed part is full, so the spill is empty whenever the fixed part has room: the common
+/// cases test the fixed part's length alone.
 pub(crate) struct NodeStack {
     small: [(u32, u16, f32); 128],
     len: usize,
@@ -160,7 +162,7 @@ impl NodeStack {
     #[inline(always)]
     fn push_first(&mut self, entries: [(u32, u16, f32); 3], count: usize) {
         debug_assert!(count <= 3);
-        if self.spill.is_empty() && self.len + 3 <= self.small.len() {
+        if self.len + 3 <= self.small.len() {
             let top = &mut self.small[self.len..self.len + 3];
             for k in 0..3 {
                 let (child, count, near) = entries[k];
@@ -181,7 +183,9 @@ impl NodeStack {
 
     #[inline(always)]
     fn pop(&mut self) -> Option<(u32, u16, f32)> {
-        if let Some(e) = self.spill.pop() {
+        if self.len == self.small.len()
+            && let Some(e) = self.spill.pop()
+        {
             return Some(e);
         }
         if self.len == 0 {
@@ -891,6 +895,40 @@ mod tests {
                 "origin {origin}"
             );
         }
+    }
+
+    /// Pushed past its fixed part, by one and by up to three at a time, and popped in
+    /// between, the stack gives back what a `Vec` used as a stack gives back.
+    #[test]
+    fn the_stack_spills_and_pops_as_a_vec_would() {
+        let mut stack = NodeStack::new();
+        let mut model = Vec::new();
+        for i in 0..2000u32 {
+            let k = crate::rng::PathKey::new(31, i, 0);
+            let e = |j: u32| (i * 4 + j, (i % 5) as u16, i as f32);
+            match (k.uniform(0, 0) * 4.0) as u32 {
+                0 => {
+                    stack.push(e(0));
+                    model.push(e(0));
+                }
+                1 => assert_eq!(stack.pop(), model.pop(), "step {i}"),
+                _ => {
+                    let count = (k.uniform(0, 1) * 4.0) as usize;
+                    stack.push_first([e(0), e(1), e(2)], count);
+                    model.extend_from_slice(&[e(0), e(1), e(2)][..count]);
+                }
+            }
+            assert!(stack.spill.is_empty() || stack.len == stack.small.len());
+        }
+        assert!(
+            model.len() > 300,
+            "the fixed part overflowed: {}",
+            model.len()
+        );
+        while let Some(e) = model.pop() {
+            assert_eq!(stack.pop(), Some(e));
+        }
+        assert_eq!(stack.pop(), None);
     }
 
     #[test]
