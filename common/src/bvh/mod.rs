@@ -778,6 +778,7 @@ mod tests {
                     .collect(),
             ),
         };
+        let leaves = bvh.slices();
         let mut counters = TraceCounters::default();
         let (mut found, mut tests) = (0, 0);
         for first in 0..12 {
@@ -802,15 +803,10 @@ mod tests {
                     let pr = PreparedRay::new(&ray);
                     let leaf = (first as u32, count as u16);
                     let mut best = unfound(&ray);
-                    assert!(
-                        !bvh.slices()
-                            .leaf(&pr, leaf, &mut counters, |_, _| false, &mut best)
-                    );
+                    assert!(!leaves.leaf(&pr, leaf, &mut counters, |_, _| false, &mut best));
                     assert_eq!(best, expected, "slots {first}+{count}, ray {i}");
                     let mut any = unfound(&ray);
-                    let stopped =
-                        bvh.slices()
-                            .leaf(&pr, leaf, &mut counters, |_, _| true, &mut any);
+                    let stopped = leaves.leaf(&pr, leaf, &mut counters, |_, _| true, &mut any);
                     assert_eq!(stopped, expected.is_hit(), "slots {first}+{count}, ray {i}");
                     found += usize::from(expected.is_hit());
                     tests += 2 * count as u64;
