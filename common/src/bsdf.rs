@@ -148,13 +148,26 @@ impl Bsdf {
     pub fn outgoing(&self, wo: Vec3) -> Outgoing {
         let fd = self.dielectric_fresnel(wo.z);
         let spec_prob = self.spec_prob_with(wo, fd);
-        let ggx = self.has_specular || self.force_ggx || spec_prob != 0.0;
+        let (eval_ggx, pdf_ggx) = self.ggx_terms(spec_prob);
         Outgoing {
             wo,
             fd,
             spec_prob,
-            lambda: if ggx { self.lambda(wo) } else { 0.0 },
+            lambda: if eval_ggx || pdf_ggx {
+                self.lambda(wo)
+            } else {
+                0.0
+            },
         }
+    }
+
+    /// Whether the value has a GGX term, and whether the pdf has one, where the specular
+    /// lobe is sampled with probability `spec_prob`.
+    fn ggx_terms(&self, spec_prob: f32) -> (bool, bool) {
+        (
+            self.has_specular || self.force_ggx,
+            spec_prob != 0.0 || self.force_ggx,
+        )
     }
 
     /// The BSDF value for `out`'s outgoing direction and incident `wi` (both local; zero below
@@ -171,8 +184,7 @@ impl Bsdf {
             return (Vec3::ZERO, 0.0);
         }
         let ps = out.spec_prob;
-        let eval_ggx = self.has_specular || self.force_ggx;
-        let pdf_ggx = ps != 0.0 || self.force_ggx;
+        let (eval_ggx, pdf_ggx) = self.ggx_terms(ps);
         let d = if eval_ggx || pdf_ggx { self.d(h) } else { 0.0 };
         let spec = if eval_ggx {
             let vh = wo.dot(h).max(0.0);
