@@ -400,9 +400,9 @@ const MAP_PREFETCH_AHEAD: usize = 16;
 /// still alive, ascending with gaps, so each ray read is likely a cache miss, and computing
 /// each key as its ray arrived kept about one miss in flight: the 72 k ids of the 5 M scene's
 /// depth-4 shadow rays took 6.2 ms on one thread, 86 ns a ray, where a million dense ids
-/// took 12 ns a ray (Zen 5). So where the ids are sparse each ray's computation first asks for the ray a
-/// few ids ahead. Ids that cover more than half of the rays are read nearly in order, which
-/// the hardware's own prefetch serves; there the plain map is kept.
+/// took 12 ns a ray (Zen 5). So where the ids are sparse each ray's computation first asks
+/// for the ray a few ids ahead. Ids that cover more than half of the rays are read nearly in
+/// order, which the hardware's own prefetch serves; there the plain map is kept.
 fn map_rays<T: Send>(rays: &[Ray], ids: &[u32], f: impl Fn(&Ray, u32) -> T + Sync) -> Vec<T> {
     if ids.len() * 2 >= rays.len() {
         return ids

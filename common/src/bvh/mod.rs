@@ -348,8 +348,8 @@ impl Bvh {
         // The root is inner node 0.
         let mut d = Descent::new();
         d.start(0);
-        let pr = PreparedRay::new(ray);
-        while step(&self.slices(), &pr, &mut d, counters, &stop, best) {}
+        let (tree, pr) = (self.slices(), PreparedRay::new(ray));
+        while step(&tree, &pr, &mut d, counters, &stop, best) {}
     }
 
     /// The nodes and leaf blocks as plain slices.

@@ -121,6 +121,7 @@ impl Bvh {
             out.fill(Hit::MISS);
             return tally;
         }
+        let tree = self.slices();
         // Above the cut, ray by ray: (ray, treelet root, entry distance) entries.
         let mut entries: Vec<(u32, u32, f32)> = Vec::new();
         let mut stack: Vec<(u32, u16, f32)> = Vec::new();
@@ -134,8 +135,7 @@ impl Bvh {
                     continue;
                 }
                 if count > 0 {
-                    self.slices()
-                        .leaf(&pr, (child, count), counters, |_, _| false, b);
+                    tree.leaf(&pr, (child, count), counters, |_, _| false, b);
                     continue;
                 }
                 if treelets.root_of[child as usize].is_some() {

@@ -217,11 +217,12 @@ impl PreparedRay {
     pub fn new(ray: &Ray) -> Self {
         let (o, d) = (ray.origin, ray.dir);
         let inv = d.recip();
+        let parallel = [d.x == 0.0, d.y == 0.0, d.z == 0.0];
         PreparedRay {
             origin: [Vec4::splat(o.x), Vec4::splat(o.y), Vec4::splat(o.z)],
             inv_dir: [Vec4::splat(inv.x), Vec4::splat(inv.y), Vec4::splat(inv.z)],
-            parallel: [d.x == 0.0, d.y == 0.0, d.z == 0.0],
-            all_axes: d.x != 0.0 && d.y != 0.0 && d.z != 0.0,
+            parallel,
+            all_axes: !parallel.contains(&true),
             sheared: ShearedRay::new(ray),
         }
     }
