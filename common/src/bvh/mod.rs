@@ -176,6 +176,18 @@ impl NodeStack {
         }
     }
 
+    /// Puts `entry` under every entry, so that it is popped last; on top while the fixed
+    /// part is full (the spill is above it, and a deeper stack is rare).
+    #[inline(always)]
+    fn push_under(&mut self, entry: (u32, u16, f32)) {
+        if self.len == self.small.len() {
+            return self.push(entry);
+        }
+        self.small.copy_within(0..self.len, 1);
+        self.small[0] = entry;
+        self.len += 1;
+    }
+
     fn clear(&mut self) {
         self.len = 0;
         self.spill.clear();
@@ -659,6 +671,15 @@ impl Descent {
         self.stack.clear();
         self.current = (root, 0);
     }
+
+    /// Gives this descent the subtree `(child, leaf count)`, entered at distance `near`, to
+    /// visit after every subtree it has already (so with the best hit they lead to; next
+    /// instead in the rare case its stack is past the fixed part), culled as they are when
+    /// its turn comes.
+    #[inline(always)]
+    pub(crate) fn defer(&mut self, subtree: (u32, u16), near: f32) {
+        self.stack.push_under((subtree.0, subtree.1, near));
+    }
 }
 
 /// Rays that stress exactness (for the tests of every traversal): through vertices, through
@@ -893,8 +914,9 @@ mod tests {
         }
     }
 
-    /// Pushed past its fixed part, by one and by up to three at a time, and popped in
-    /// between, the stack gives back what a `Vec` used as a stack gives back.
+    /// Pushed past its fixed part, by one and by up to three at a time, pushed under, and
+    /// popped in between, the stack gives back what a `Vec` used as a stack gives back
+    /// (with entries pushed under inserted at its start while the fixed part has room).
     #[test]
     fn the_stack_spills_and_pops_as_a_vec_would() {
         let mut stack = NodeStack::new();
@@ -902,12 +924,20 @@ mod tests {
         for i in 0..2000u32 {
             let k = crate::rng::PathKey::new(31, i, 0);
             let e = |j: u32| (i * 4 + j, (i % 5) as u16, i as f32);
-            match (k.uniform(0, 0) * 4.0) as u32 {
+            match (k.uniform(0, 0) * 5.0) as u32 {
                 0 => {
                     stack.push(e(0));
                     model.push(e(0));
                 }
                 1 => assert_eq!(stack.pop(), model.pop(), "step {i}"),
+                2 => {
+                    stack.push_under(e(0));
+                    if model.len() < stack.small.len() {
+                        model.insert(0, e(0));
+                    } else {
+                        model.push(e(0));
+                    }
+                }
                 _ => {
                     let count = (k.uniform(0, 1) * 4.0) as usize;
                     stack.push_first([e(0), e(1), e(2)], count);

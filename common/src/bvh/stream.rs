@@ -32,7 +32,9 @@
 //! turn, one node each, which lets their misses overlap; a new hand-off waits for a free
 //! slot, and the stream goes on meanwhile. Each descent prefetches the node it will visit
 //! next, and the stream each child it pushes, so the fetches run while other work goes on.
-//! Prefetches are hints: they change no result.
+//! Prefetches are hints: they change no result. A subtree handed over to a ray whose own
+//! descent is still running elsewhere is left to that descent, to visit after the rest, so
+//! that it is culled by the best hit found first, as per-ray traversal would cull it.
 //!
 //! The traversal is written over the tree ([`StreamTree`], over the descents' `Tree`), so
 //! the eight-wide experiment (`eight.rs`) runs this same code with its own node test.
@@ -74,11 +76,17 @@ pub struct StreamScratch {
     slot_rays: Vec<Option<u32>>,
     /// The free descent slots, so that a hand-off finds one without scanning them all.
     free_slots: Vec<u32>,
+    /// The descent slot of each ray of the stream while it descends, else [`NO_SLOT`].
+    ray_slots: Vec<u32>,
     /// Below this many rays in a subtree the stream hands each of them to per-ray traversal.
     pub solo_below: usize,
     /// How many handed-over rays descend at once, one node each in turn, so that their
     /// cache misses overlap; 1 traces each to its end before the stream goes on.
     pub interleave: usize,
+    /// Whether a subtree handed over to a ray whose descent is running is left to that
+    /// descent (`join`; the default) or given a descent of its own; false is for the
+    /// benchmark's and the tests' comparisons. Either way the results are the same bits.
+    pub defer_to_descents: bool,
     /// Where the node tests go, added up over every stream this scratch traces (the
     /// benchmark reads them from a fresh scratch).
     pub tally: StreamTally,
@@ -203,6 +211,9 @@ pub struct StreamTally {
     pub leaf_rays: u64,
     /// Their triangle tests (the rest of `TraceCounters::tri_tests` are the descents').
     pub leaf_tri_tests: u64,
+    /// Subtrees that the stream left to the running descent of a ray that entered them
+    /// (`join`) instead of handing the ray a new descent there.
+    pub deferred: u64,
 }
 
 /// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
@@ -223,6 +234,9 @@ pub const SOLO_BELOW: usize = 8;
 /// 2.55-2.89 (16 was no better than 12). Before the prefetch, 4 was best: 1.16-1.27 times
 /// one by one.
 pub const INTERLEAVE: usize = 12;
+
+/// The descent slot of a ray that has none running.
+const NO_SLOT: u32 = u32::MAX;
 
 /// The best distance of an occlusion ray that has found its hit: no subtree is live for it,
 /// since entry distances are never negative.
@@ -360,8 +374,10 @@ impl Default for StreamScratch {
             descents: Vec::new(),
             slot_rays: Vec::new(),
             free_slots: Vec::new(),
+            ray_slots: Vec::new(),
             solo_below: SOLO_BELOW,
             interleave: INTERLEAVE,
+            defer_to_descents: true,
             pair_filter: true,
             #[cfg(target_arch = "x86_64")]
             simd: wide_avx::token(),
@@ -503,7 +519,7 @@ pub(super) fn stream<const N: usize, T: StreamTree<N>>(
         if len < solo {
             for k in start..start + len {
                 if let Some(i) = s.live(k) {
-                    hand_off(tree, s, counters, any_hit, child, i);
+                    hand_off(tree, s, counters, any_hit, child, s.arena[k].1, i);
                 }
             }
             continue;
@@ -565,6 +581,8 @@ fn prepare<const N: usize, T: StreamTree<N>>(
     // many of those misses in flight at once.
     s.gathered.clear();
     s.gathered.extend(ids.iter().map(|&id| rays[id as usize]));
+    s.ray_slots.clear();
+    s.ray_slots.resize(ids.len(), NO_SLOT);
     for r in &s.gathered {
         s.prepared.push(PreparedRay::new(r));
         s.best.push(unfound(r));
@@ -606,8 +624,30 @@ fn leaf<const N: usize, T: StreamTree<N>>(
     }
 }
 
-/// Hands ray `i` to a per-ray descent of the subtree under inner node `child`, in a free
-/// slot once there is one (advancing the others until one ends).
+/// Leaves the subtree under inner node `child`, which ray `i` enters at `near`, to the
+/// ray's descent if one is running; whether one was. That descent visits it after the subtrees
+/// it already has, and culls it if the best hit they lead to is nearer, as per-ray
+/// traversal would. Tested at once instead, the ray meets it with a best hit its descent
+/// has not yet found: on the 5 M-triangle benchmark scene's depth-2 rays, 12 descents at
+/// once made 67.8 node tests and 4.85 triangle tests per ray against 64.9 and 4.77 one at
+/// a time; left to the descents, 65.6 and 4.77 (`bench --trace-once streams`). Left to them
+/// too, the rays of a list long enough to filter made 69.3: they lose the shared fetches.
+/// Leaves are tested at once: left to the descents as well, they changed the counts by
+/// less than 0.2 %.
+#[inline(always)]
+fn join(s: &mut StreamScratch, child: u32, near: f32, i: usize) -> bool {
+    let slot = s.ray_slots[i];
+    if slot == NO_SLOT || !s.defer_to_descents {
+        return false;
+    }
+    s.descents[slot as usize].defer((child, 0), near);
+    s.tally.deferred += 1;
+    true
+}
+
+/// Hands ray `i`, which enters the subtree under inner node `child` at `near`, to a
+/// per-ray descent: to its own if it has one running ([`join`]), else to a new one in a
+/// free slot once there is one (advancing the others until one ends).
 #[inline(always)]
 fn hand_off<const N: usize, T: StreamTree<N>>(
     tree: &T,
@@ -615,14 +655,19 @@ fn hand_off<const N: usize, T: StreamTree<N>>(
     counters: &mut TraceCounters,
     any_hit: bool,
     child: u32,
+    near: f32,
     i: usize,
 ) {
+    if join(s, child, near, i) {
+        return;
+    }
     let slot = match s.free_slots.pop() {
         Some(free) => free as usize,
         None => advance(tree, s, counters, any_hit, true),
     };
     s.descents[slot].start(child);
     s.slot_rays[slot] = Some(i as u32);
+    s.ray_slots[i] = slot as u32;
     if s.slot_rays.len() == 1 {
         advance(tree, s, counters, any_hit, false);
     }
@@ -666,6 +711,7 @@ fn advance<const N: usize, T: StreamTree<N>>(
                 best.t = FINISHED;
             }
             *ray = None;
+            s.ray_slots[i] = NO_SLOT;
             s.free_slots.push(slot as u32);
         }
         if until_one && let Some(slot) = s.free_slots.pop() {
@@ -742,7 +788,8 @@ mod tests {
     /// A stream that never hands over makes all its node tests filtering and all its
     /// triangle tests at the leaves its lists reach; one that hands over at the root makes
     /// none; in between each share lies strictly between, and the unsplit tests are a part
-    /// of the filter's.
+    /// of the filter's. Only a stream that hands over leaves subtrees to descents, and
+    /// doing so makes fewer node and triangle tests than testing the rays there at once.
     #[test]
     fn the_tally_splits_node_and_triangle_tests_by_where_they_are_made() {
         let scene = cornell_spheres(2000).to_scene();
@@ -750,9 +797,10 @@ mod tests {
         let rays = hard_rays(&scene, 4096, 7);
         let ids: Vec<u32> = (0..rays.len() as u32).collect();
         let mut hits = vec![Hit::MISS; ids.len()];
-        let mut trace = |solo_below: usize| {
+        let mut trace = |solo_below: usize, defer_to_descents: bool| {
             let mut scratch = StreamScratch {
                 solo_below,
+                defer_to_descents,
                 ..StreamScratch::default()
             };
             let mut counters = TraceCounters::default();
@@ -767,13 +815,13 @@ mod tests {
             }
             (scratch.tally, counters)
         };
-        let (pure, counters) = trace(0);
+        let (pure, counters) = trace(0, true);
         assert_eq!(pure.filter_node_tests, counters.node_tests);
         assert_eq!(pure.leaf_tri_tests, counters.tri_tests);
         assert!(0 < pure.leaf_lists && pure.leaf_lists < pure.leaf_rays);
-        let (per_ray, _) = trace(usize::MAX);
+        let (per_ray, _) = trace(usize::MAX, true);
         assert_eq!(per_ray, StreamTally::default());
-        let (handed, counters) = trace(SOLO_BELOW);
+        let (handed, counters) = trace(SOLO_BELOW, true);
         let tests = counters.node_tests;
         assert!(0 < handed.filter_node_tests && handed.filter_node_tests < tests);
         assert!(
@@ -781,5 +829,16 @@ mod tests {
         );
         assert!(0 < handed.leaf_tri_tests && handed.leaf_tri_tests < counters.tri_tests);
         assert!(handed.leaf_lists <= handed.leaf_rays && handed.leaf_rays < pure.leaf_rays);
+        // Subtrees are left only to running descents, and cut the tests made.
+        assert!(pure.deferred == 0 && handed.deferred > 0);
+        let (at_once, tested_at_once) = trace(SOLO_BELOW, false);
+        assert_eq!(at_once.deferred, 0);
+        assert!(
+            tests < tested_at_once.node_tests && counters.tri_tests < tested_at_once.tri_tests,
+            "left to descents {tests} node tests, {} triangle tests; tested at once {}, {}",
+            counters.tri_tests,
+            tested_at_once.node_tests,
+            tested_at_once.tri_tests
+        );
     }
 }

@@ -61,6 +61,9 @@ pub struct LayoutResult {
     /// an entry-point search by the cluster's bounding volume could save
     /// ([`clustrace_common::bvh::StreamTally`]).
     pub stream_unsplit_node_tests_per_ray: f64,
+    /// Subtrees per ray that the stream left to a ray's running descent
+    /// ([`clustrace_common::bvh::StreamTally::deferred`]).
+    pub stream_deferred_per_ray: f64,
     /// Live rays per leaf list the stream reached (not counting the leaves of handed-over
     /// rays' descents).
     pub stream_leaf_rays_per_list: f64,
@@ -164,7 +167,8 @@ pub struct BoundsRound {
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
     /// The clustering's streams with the default filter, traced whole, in turn with
-    /// `pair_stream` and `portable_stream` (each round starting one later).
+    /// `pair_stream`, `portable_stream` and `undeferred_stream` (each round starting one
+    /// later).
     pub default_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
     /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off).
@@ -172,6 +176,9 @@ pub struct BoundsRound {
     /// The clustering's streams filtering two rays per instruction where the CPU has AVX2
     /// ([`StreamScratch::ray_lanes`] off).
     pub pair_stream: f64,
+    /// The clustering's streams giving every subtree handed over a descent of its own, even
+    /// to a ray whose descent is running ([`StreamScratch::defer_to_descents`] off).
+    pub undeferred_stream: f64,
     /// How many rays the default filter tests per instruction, a ray per lane: 16 where the
     /// CPU has AVX-512, 8 where it has AVX2; 0 where it is `pair_stream`'s filter.
     pub ray_lanes: usize,
@@ -237,6 +244,8 @@ fn bounds(
     portable.ray_lanes = false;
     let mut paired = StreamScratch::default();
     paired.ray_lanes = false;
+    let mut undeferred = StreamScratch::default();
+    undeferred.defer_to_descents = false;
     let time = |f: &mut dyn FnMut()| {
         let start = Instant::now();
         f();
@@ -294,19 +303,25 @@ fn bounds(
                 });
             })
         };
-        // The three filters in turn, each round starting one later, so that none is
-        // always the one traced right after the per-ray traces.
-        let mut filters = [0.0; 3];
-        for k in 0..3 {
-            let f = (k + round) % 3;
-            let s = match f {
+        // The three filters and the streams that defer nothing in turn, each round starting
+        // one later, so that none is always the one traced right after the per-ray traces.
+        let mut variants = [0.0; 4];
+        for k in 0..4 {
+            let v = (k + round) % 4;
+            let s = match v {
                 0 => &mut scratch,
                 1 => &mut paired,
-                _ => &mut portable,
+                2 => &mut portable,
+                _ => &mut undeferred,
             };
-            filters[f] = streams(s);
+            variants[v] = streams(s);
         }
-        let [default_stream, pair_stream, portable_stream] = filters;
+        let [
+            default_stream,
+            pair_stream,
+            portable_stream,
+            undeferred_stream,
+        ] = variants;
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         each_cluster(clustering, &seq, &mut out, |ids, out| {
             cold_stream +=
@@ -328,6 +343,7 @@ fn bounds(
             default_stream: rate(default_stream),
             portable_stream: rate(portable_stream),
             pair_stream: rate(pair_stream),
+            undeferred_stream: rate(undeferred_stream),
             ray_lanes: scratch.ray_lanes_width(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
@@ -874,6 +890,7 @@ pub fn compare(
         stream_node_tests_per_ray: stream_counters.node_tests as f64 / n,
         stream_filter_node_tests_per_ray: tally.filter_node_tests as f64 / n,
         stream_unsplit_node_tests_per_ray: tally.unsplit_node_tests as f64 / n,
+        stream_deferred_per_ray: tally.deferred as f64 / n,
         stream_leaf_rays_per_list: tally.leaf_rays as f64 / tally.leaf_lists.max(1) as f64,
         stream_leaf_tri_share: tally.leaf_tri_tests as f64
             / stream_counters.tri_tests.max(1) as f64,

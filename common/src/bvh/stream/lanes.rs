@@ -349,7 +349,7 @@ impl<S: Lanes> Run<'_, S> {
         for i in 0..n {
             let pr = &s.prepared[i];
             if !pr.pairs() {
-                hand_off(bvh, s, counters, any_hit, 0, i);
+                hand_off(bvh, s, counters, any_hit, 0, 0.0, i);
                 continue;
             }
             let cols = &mut s.columns;
@@ -369,15 +369,15 @@ impl<S: Lanes> Run<'_, S> {
             if count > 0 || list.len() < s.solo_below {
                 let mut any = false;
                 for k in list {
-                    let i = s.columns.ray[k] as usize;
-                    if s.columns.near[k] > s.best[i].t * WIDEN {
+                    let (i, near) = (s.columns.ray[k] as usize, s.columns.near[k]);
+                    if near > s.best[i].t * WIDEN {
                         continue;
                     }
                     if count > 0 {
                         super::leaf(bvh, s, counters, any_hit, (child, count), i);
                         any = true;
                     } else {
-                        hand_off(bvh, s, counters, any_hit, child, i);
+                        hand_off(bvh, s, counters, any_hit, child, near, i);
                     }
                 }
                 s.tally.leaf_lists += u64::from(any);
