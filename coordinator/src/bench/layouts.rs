@@ -177,8 +177,7 @@ pub struct BoundsRound {
     /// ([`StreamScratch::ray_lanes`] off).
     pub pair_stream: f64,
     /// The clustering's streams giving every subtree handed over a descent of its own, even
-    /// to a ray whose descent is running ([`StreamScratch::defer_to_descents`] off, in the
-    /// default's scratch).
+    /// to a ray whose descent is running ([`StreamScratch::defer_to_descents`] off).
     pub undeferred_stream: f64,
     /// How many rays the default filter tests per instruction, a ray per lane: 16 where the
     /// CPU has AVX-512, 8 where it has AVX2; 0 where it is `pair_stream`'s filter.
@@ -240,11 +239,6 @@ fn bounds(
     let seq: Vec<u32> = (0..n as u32).collect();
     let mut out = vec![Hit::MISS; n];
     let mut scratch = StreamScratch::default();
-    let mut portable = StreamScratch::default();
-    portable.pair_filter = false;
-    portable.ray_lanes = false;
-    let mut paired = StreamScratch::default();
-    paired.ray_lanes = false;
     let time = |f: &mut dyn FnMut()| {
         let start = Instant::now();
         f();
@@ -304,20 +298,21 @@ fn bounds(
         };
         // The three filters and the streams that defer nothing in turn, each round starting
         // one later, so that none is always the one traced right after the per-ray traces.
-        // The streams that defer nothing use the default's scratch: traced with a scratch of
-        // their own, identical streams of the Cornell box were 4-5 % faster in every round.
+        // All in the one scratch, switched: traced with a scratch of its own, the same
+        // streams of the Cornell box ran 4-5 % faster in every round.
         let mut variants = [0.0; 4];
         for k in 0..4 {
             let v = (k + round) % 4;
-            let s = match v {
-                1 => &mut paired,
-                2 => &mut portable,
-                _ => &mut scratch,
-            };
-            s.defer_to_descents = v != 3;
-            variants[v] = streams(s);
+            scratch.ray_lanes = v == 0 || v == 3;
+            scratch.pair_filter = v != 2;
+            scratch.defer_to_descents = v != 3;
+            variants[v] = streams(&mut scratch);
         }
-        scratch.defer_to_descents = true;
+        (
+            scratch.ray_lanes,
+            scratch.pair_filter,
+            scratch.defer_to_descents,
+        ) = (true, true, true);
         let [
             default_stream,
             pair_stream,
