@@ -625,15 +625,15 @@ fn leaf<const N: usize, T: StreamTree<N>>(
 }
 
 /// Leaves the subtree under inner node `child`, which ray `i` enters at `near`, to the
-/// ray's descent if one is running; whether one was. That descent visits it after the subtrees
-/// it already has, and culls it if the best hit they lead to is nearer, as per-ray
+/// ray's descent if one is running; whether one was. That descent visits it after the
+/// subtrees it already has, and culls it if the best hit they lead to is nearer, as per-ray
 /// traversal would. Tested at once instead, the ray meets it with a best hit its descent
 /// has not yet found: on the 5 M-triangle benchmark scene's depth-2 rays, 12 descents at
-/// once made 67.8 node tests and 4.85 triangle tests per ray against 64.9 and 4.77 one at
-/// a time; left to the descents, 65.6 and 4.77 (`bench --trace-once streams`). Left to them
+/// once made 67.8 node tests and 4.85 triangle tests per ray against 64.9 and 4.77 one at a
+/// time; left to the descents, 65.6 and 4.78 (`bench --trace-once streams`). Left to them
 /// too, the rays of a list long enough to filter made 69.3: they lose the shared fetches.
-/// Leaves are tested at once: left to the descents as well, they changed the counts by
-/// less than 0.2 %.
+/// Leaves are tested at once: left to the descents as well, they changed the counts by less
+/// than 0.2 %.
 #[inline(always)]
 fn join(s: &mut StreamScratch, child: u32, near: f32, i: usize) -> bool {
     let slot = s.ray_slots[i];
