@@ -299,7 +299,7 @@ fn bounds(
         // The three filters and the streams that defer nothing in turn, each round starting
         // one later, so that none is always the one traced right after the per-ray traces.
         // All in the one scratch, switched: in a full run, traced with a scratch of its
-        // own, the same streams of the Cornell box (the same counts) ran 4-5 % faster in
+        // own, the Cornell box's streams, doing the same work, ran 4-5 % faster in
         // every round.
         let mut variants = [0.0; 4];
         for k in 0..4 {
