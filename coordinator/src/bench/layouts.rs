@@ -301,19 +301,32 @@ fn bounds(
         // All in the one scratch, switched: in a full run, traced with a scratch of its
         // own, the Cornell box's streams, doing the same work, ran 4-5 % faster in
         // every round.
+        let defaults = (
+            scratch.ray_lanes,
+            scratch.pair_filter,
+            scratch.defer_to_descents,
+        );
         let mut variants = [0.0; 4];
         for k in 0..4 {
             let v = (k + round) % 4;
-            scratch.ray_lanes = v == 0 || v == 3;
-            scratch.pair_filter = v != 2;
-            scratch.defer_to_descents = v != 3;
+            (
+                scratch.ray_lanes,
+                scratch.pair_filter,
+                scratch.defer_to_descents,
+            ) = defaults;
+            match v {
+                1 => scratch.ray_lanes = false,
+                2 => (scratch.ray_lanes, scratch.pair_filter) = (false, false),
+                3 => scratch.defer_to_descents = false,
+                _ => {}
+            }
             variants[v] = streams(&mut scratch);
         }
         (
             scratch.ray_lanes,
             scratch.pair_filter,
             scratch.defer_to_descents,
-        ) = (true, true, true);
+        ) = defaults;
         let [
             default_stream,
             pair_stream,
