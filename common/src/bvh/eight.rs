@@ -388,7 +388,7 @@ mod tests {
     use super::*;
     use crate::procedural::cornell_spheres;
 
-    /// Three hundred thousand rays that stress exactness, one, three and `INTERLEAVE` (12)
+    /// Three hundred thousand rays that stress exactness, one, three and `INTERLEAVE` (24)
     /// at once: every closest hit over the eight-wide tree equals per-ray traversal's of the
     /// four-wide one; the tree has at most eight lanes per node and fewer nodes.
     #[test]
@@ -418,7 +418,7 @@ mod tests {
 
     /// Four hundred thousand rays (every 29th along an axis, so the test's exact branch for
     /// parallel axes runs too), in clusters of 1 to 292, with four hand-off thresholds and
-    /// one to `INTERLEAVE` (12) descents at once: closest hits and occlusion of eight-wide
+    /// one to `INTERLEAVE` (24) descents at once: closest hits and occlusion of eight-wide
     /// streams equal per-ray traversal's of the four-wide tree.
     #[test]
     fn eight_wide_streams_give_exactly_the_per_ray_hits() {

@@ -231,9 +231,12 @@ pub const SOLO_BELOW: usize = 8;
 /// 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4 (`bench --rays-only`,
 /// `--interleave-sweep`; BENCHMARKS.md). On a Zen 5, alternated six times, 12 at once
 /// traced 1.89-2.19 M rays/s per ray against 1.48-1.90 at 8, and streams 2.73-3.08 against
-/// 2.55-2.89 (16 was no better than 12). Before the prefetch, 4 was best: 1.16-1.27 times
-/// one by one.
-pub const INTERLEAVE: usize = 12;
+/// 2.55-2.89. Swept again there on 5 M depth-1 and depth-2 rays, three rounds each, per-ray
+/// traversal 24 at once traced 2.57-2.68 and 2.23-2.28 M rays/s against 2.39-2.45 and
+/// 1.99-2.00 at 12 (32 was within 2 % of 24), and the streams 3.66-3.71 and 3.11-3.15
+/// against 3.64-3.69 and 3.00-3.02; on the 10 k scene and the Cornell box neither moved.
+/// Before the prefetch, 4 was best: 1.16-1.27 times one by one.
+pub const INTERLEAVE: usize = 24;
 
 /// The descent slot of a ray that has none running.
 const NO_SLOT: u32 = u32::MAX;
