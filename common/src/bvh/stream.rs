@@ -733,9 +733,9 @@ mod tests {
     use crate::procedural::cornell_spheres;
 
     /// A million and a quarter rays (five seeds of 250 k, one in eleven moving along only
-    /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to 12
-    /// descents at once (so with subtrees left to running descents) and every filter:
-    /// closest hits and occlusion of the stream equal the per-ray ones.
+    /// two axes), in clusters of 1 to 389 rays, with four hand-off thresholds, one to
+    /// `INTERLEAVE` (24) descents at once (so with subtrees left to running descents) and
+    /// every filter: closest hits and occlusion of the stream equal the per-ray ones.
     #[test]
     fn stream_traversal_gives_exactly_the_per_ray_hits() {
         let scene = cornell_spheres(5000).to_scene();
