@@ -490,19 +490,29 @@ fn corrupt_results_are_rejected_and_the_liar_is_blocklisted() {
     let dir = Dir::new("corrupt");
     let want = reference(&dir, SMALL);
     let (out, stats) = (dir.path("farm.exr"), dir.path("farm.json"));
-    let (mut coord, url) = coordinator(&out, &stats, SMALL, &["--min-workers", "2"]);
+    // Backups off: with them the honest worker's backup lease may finish a liar's task
+    // first, and the liar's late result is then discarded unchecked, so whether the liar
+    // failed `max_failures` tasks before the image was done depended on timing (in one CI
+    // run it was rejected twice, and four of its results came late).
+    let (mut coord, url) = coordinator(
+        &out,
+        &stats,
+        SMALL,
+        &["--min-workers", "2", "--backups", "off"],
+    );
     let _liar = worker(&url, "liar", &["--fault", "corrupt"]);
     let _honest = worker(&url, "honest", &[]);
     assert_same_image(&mut coord, &out, &want);
     let farm = farm_stats(&stats);
     let liar = worker_named(&farm, "liar");
-    assert!(liar["rejected"].as_u64() >= Some(1), "{farm}");
+    // Blocklisted at the third failed task (`FarmConfig::max_failures`).
+    assert!(liar["rejected"].as_u64() >= Some(3), "{farm}");
     assert_eq!(liar["tasks"], 0, "no corrupt result accepted: {farm}");
     assert_eq!(liar["blocklisted"], true, "{farm}");
-    // Each rejected task went back to the queue, or a backup lease already held it.
+    // Each rejected task went back to the queue.
     let t = &farm["totals"];
-    let covered = t["requeued"].as_u64().unwrap_or(0) + t["backups"].as_u64().unwrap_or(0);
-    assert!(covered >= liar["rejected"].as_u64().unwrap_or(0), "{farm}");
+    assert_eq!(t["backups"], 0, "{farm}");
+    assert!(t["requeued"].as_u64() >= liar["rejected"].as_u64(), "{farm}");
 }
 
 #[test]
