@@ -512,7 +512,10 @@ fn corrupt_results_are_rejected_and_the_liar_is_blocklisted() {
     // Each rejected task went back to the queue.
     let t = &farm["totals"];
     assert_eq!(t["backups"], 0, "{farm}");
-    assert!(t["requeued"].as_u64() >= liar["rejected"].as_u64(), "{farm}");
+    assert!(
+        t["requeued"].as_u64() >= liar["rejected"].as_u64(),
+        "{farm}"
+    );
 }
 
 #[test]
