@@ -167,8 +167,9 @@ pub struct BoundsRound {
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
     /// The clustering's streams with the default filter, traced whole, in turn with
-    /// `pair_stream`, `portable_stream` and `undeferred_stream` (each round starting one
-    /// later).
+    /// `pair_stream`, `portable_stream`, `undeferred_stream` and `gathered_stream` (each
+    /// round starting one later). Like every stream of this table but the last, their rays
+    /// are read in sequence, copied into cluster order first.
     pub default_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
     /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off).
@@ -179,6 +180,9 @@ pub struct BoundsRound {
     /// The clustering's streams giving every subtree handed over a descent of its own, even
     /// to a ray whose descent is running ([`StreamScratch::defer_to_descents`] off).
     pub undeferred_stream: f64,
+    /// The clustering's streams gathering each cluster's rays by id from the rays in the
+    /// order they were made, as a render's streams gather them from its paths.
+    pub gathered_stream: f64,
     /// How many rays the default filter tests per instruction, a ray per lane: 16 where the
     /// CPU has AVX-512, 8 where it has AVX2; 0 where it is `pair_stream`'s filter.
     pub ray_lanes: usize,
@@ -289,26 +293,26 @@ fn bounds(
                 bvh.closest_stream(&by_end, ids, out, &mut fetches, &mut scratch);
             }
         });
-        let mut streams = |s: &mut StreamScratch| {
+        let mut streams = |s: &mut StreamScratch, rays: &[Ray], order: &[u32]| {
             time(&mut || {
-                each_cluster(clustering, &seq, &mut out, |ids, out| {
-                    bvh.closest_stream(&by_cluster, ids, out, &mut c, s);
+                each_cluster(clustering, order, &mut out, |ids, out| {
+                    bvh.closest_stream(rays, ids, out, &mut c, s);
                 });
             })
         };
-        // The three filters and the streams that defer nothing in turn, each round starting
-        // one later, so that none is always the one traced right after the per-ray traces.
-        // All in the one scratch, switched: in a full run, traced with a scratch of its
-        // own, the Cornell box's streams, doing the same work, ran 4-5 % faster in
-        // every round.
+        // The three filters, the streams that defer nothing and those that gather their
+        // rays in turn, each round starting one later, so that none is always the one
+        // traced right after the per-ray traces. All in the one scratch, switched: in a
+        // full run, traced with a scratch of its own, the Cornell box's streams, doing the
+        // same work, ran 4-5 % faster in every round.
         let defaults = (
             scratch.ray_lanes,
             scratch.pair_filter,
             scratch.defer_to_descents,
         );
-        let mut variants = [0.0; 4];
-        for k in 0..4 {
-            let v = (k + round) % 4;
+        let mut variants = [0.0; 5];
+        for k in 0..5 {
+            let v = (k + round) % 5;
             (
                 scratch.ray_lanes,
                 scratch.pair_filter,
@@ -320,7 +324,11 @@ fn bounds(
                 3 => scratch.defer_to_descents = false,
                 _ => {}
             }
-            variants[v] = streams(&mut scratch);
+            variants[v] = if v == 4 {
+                streams(&mut scratch, rays, &clustering.order)
+            } else {
+                streams(&mut scratch, &by_cluster, &seq)
+            };
         }
         (
             scratch.ray_lanes,
@@ -332,6 +340,7 @@ fn bounds(
             pair_stream,
             portable_stream,
             undeferred_stream,
+            gathered_stream,
         ] = variants;
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         each_cluster(clustering, &seq, &mut out, |ids, out| {
@@ -355,6 +364,7 @@ fn bounds(
             portable_stream: rate(portable_stream),
             pair_stream: rate(pair_stream),
             undeferred_stream: rate(undeferred_stream),
+            gathered_stream: rate(gathered_stream),
             ray_lanes: scratch.ray_lanes_width(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
