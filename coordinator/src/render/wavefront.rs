@@ -46,6 +46,10 @@ pub struct SceneFacts {
 /// than 8 in one paired run of four renders each).
 const SHADE_PREFETCH_AHEAD: usize = 8;
 
+/// Paths per task of the shade stage: each task shades the live paths of its chunk of the
+/// pass.
+const SHADE_CHUNK: usize = 4096;
+
 /// What the trace stages of a pass share.
 struct StageContext<'a> {
     settings: &'a RenderSettings,
@@ -280,55 +284,58 @@ pub fn render_pass(
         // are in path order but land anywhere in the scene's triangle arrays: each path
         // prefetches the triangle of the path a few places ahead, so its loads overlap the
         // shading in between (5 M triangles: the stage 5–21 % faster in six renders each,
-        // median 12 %, BENCHMARKS.md, sixth session).
+        // median 12 %, BENCHMARKS.md, sixth session). Only the live paths (`active`) are
+        // visited, chunk by chunk of the pass, so a deep depth does not walk every path in
+        // flight; a path's shadow flag is set only when it queues a shadow ray, so the
+        // flags of the last depth's shadow rays are cleared first.
         let t = Instant::now();
+        for &id in &shadow_ids {
+            has_shadow[id as usize] = false;
+        }
         states
-            .par_iter_mut()
-            .zip(rays.par_iter_mut())
-            .zip(alive.par_iter_mut())
-            .zip(hits.par_iter())
+            .par_chunks_mut(SHADE_CHUNK)
+            .zip(rays.par_chunks_mut(SHADE_CHUNK))
+            .zip(alive.par_chunks_mut(SHADE_CHUNK))
             .zip(
                 shadow_rays
-                    .par_iter_mut()
-                    .zip(shadow_value.par_iter_mut())
-                    .zip(has_shadow.par_iter_mut()),
+                    .par_chunks_mut(SHADE_CHUNK)
+                    .zip(shadow_value.par_chunks_mut(SHADE_CHUNK))
+                    .zip(has_shadow.par_chunks_mut(SHADE_CHUNK)),
             )
             .enumerate()
-            .for_each(
-                |(i, ((((state, ray), alive), hit), ((sray, svalue), shas)))| {
-                    if let Some(ahead) = hits.get(i + SHADE_PREFETCH_AHEAD)
-                        && ahead.is_hit()
+            .for_each(|(c, (((states, rays), alive), ((srays, svalues), shas)))| {
+                let base = c * SHADE_CHUNK;
+                let first = active.partition_point(|&id| (id as usize) < base);
+                let end = active.partition_point(|&id| (id as usize) < base + states.len());
+                for at in first..end {
+                    if let Some(&ahead) = active.get(at + SHADE_PREFETCH_AHEAD)
+                        && hits[ahead as usize].is_hit()
                     {
-                        ctx.scene.prefetch_hit(ahead.prim);
+                        ctx.scene.prefetch_hit(hits[ahead as usize].prim);
                     }
-                    *shas = false;
-                    if !*alive {
-                        return;
-                    }
-                    let result = ctx.shade(state, ray, hit);
+                    let id = active[at] as usize;
+                    let i = id - base;
+                    let result = ctx.shade(&mut states[i], &rays[i], &hits[id]);
                     if let Some((r, v)) = result.shadow {
-                        (*sray, *svalue, *shas) = (r, v, true);
+                        (srays[i], svalues[i], shas[i]) = (r, v, true);
                     }
                     match result.next {
-                        Some(next) => *ray = next,
-                        None => *alive = false,
+                        Some(next) => rays[i] = next,
+                        None => alive[i] = false,
                     }
-                },
-            );
+                }
+            });
         stats.depth(depth).shade_s += t.elapsed().as_secs_f64();
 
         // end: the shadow rays wait for the next batch; the paths that continue form the
         // next depth
-        shadow_ids = (0..n as u32).filter(|&i| has_shadow[i as usize]).collect();
+        shadow_ids = active
+            .iter()
+            .copied()
+            .filter(|&i| has_shadow[i as usize])
+            .collect();
         depth_rays = active.len() as u64;
-        // A retired path's hit is cleared, so the shade stage prefetches nothing for it.
-        active.retain(|&id| {
-            let keep = alive[id as usize];
-            if !keep {
-                hits[id as usize] = Hit::MISS;
-            }
-            keep
-        });
+        active.retain(|&id| alive[id as usize]);
         depth += 1;
     }
     let pass_bytes = states.capacity() * size_of::<PathState>()
