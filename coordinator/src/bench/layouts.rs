@@ -313,11 +313,6 @@ fn bounds(
         let mut variants = [0.0; 5];
         for k in 0..5 {
             let v = (k + round) % 5;
-            (
-                scratch.ray_lanes,
-                scratch.pair_filter,
-                scratch.defer_to_descents,
-            ) = defaults;
             match v {
                 1 => scratch.ray_lanes = false,
                 2 => (scratch.ray_lanes, scratch.pair_filter) = (false, false),
@@ -329,12 +324,12 @@ fn bounds(
             } else {
                 streams(&mut scratch, &by_cluster, &seq)
             };
+            (
+                scratch.ray_lanes,
+                scratch.pair_filter,
+                scratch.defer_to_descents,
+            ) = defaults;
         }
-        (
-            scratch.ray_lanes,
-            scratch.pair_filter,
-            scratch.defer_to_descents,
-        ) = defaults;
         let [
             default_stream,
             pair_stream,

@@ -306,12 +306,14 @@ pub fn render_pass(
             .for_each(|(c, (((states, rays), alive), ((srays, svalues), shas)))| {
                 let base = c * SHADE_CHUNK;
                 let first = active.partition_point(|&id| (id as usize) < base);
-                let end = active.partition_point(|&id| (id as usize) < base + states.len());
+                let end = first
+                    + active[first..].partition_point(|&id| (id as usize) < base + states.len());
                 for at in first..end {
                     if let Some(&ahead) = active.get(at + SHADE_PREFETCH_AHEAD)
-                        && hits[ahead as usize].is_hit()
+                        && let ahead = &hits[ahead as usize]
+                        && ahead.is_hit()
                     {
-                        ctx.scene.prefetch_hit(hits[ahead as usize].prim);
+                        ctx.scene.prefetch_hit(ahead.prim);
                     }
                     let id = active[at] as usize;
                     let i = id - base;
