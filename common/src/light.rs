@@ -146,7 +146,7 @@ impl LightSet {
         match self.lights[index] {
             Light::Triangle { prim, area } => {
                 let (b1, b2) = uniform_triangle(u);
-                let hp = scene.hit_point(prim, b1, b2);
+                let hp = scene.light_point(prim, b1, b2);
                 let to = hp.p - p;
                 let dist2 = to.length_squared();
                 if dist2.is_nan() || dist2 <= 0.0 {
@@ -159,7 +159,7 @@ impl LightSet {
                 } else {
                     cos_light
                 };
-                let culled = cos_light <= 0.0 || hp.surface.emission == Vec3::ZERO;
+                let culled = cos_light <= 0.0 || hp.emission == Vec3::ZERO;
                 if culled && !keep_culled {
                     return None;
                 }
@@ -172,11 +172,7 @@ impl LightSet {
                 Some(LightSample {
                     shadow_ray,
                     wi,
-                    li: if culled {
-                        Vec3::ZERO
-                    } else {
-                        hp.surface.emission
-                    },
+                    li: if culled { Vec3::ZERO } else { hp.emission },
                     pdf,
                     is_delta: false,
                 })

@@ -88,22 +88,29 @@ impl Material {
             + u32::from(emissive)
     }
 
+    /// The radiance the material emits at texture coordinates `uv` (zero where it does not
+    /// emit): [`Material::at`]'s `emission`, for a light sample, which needs nothing else.
+    pub fn emission_at(&self, uv: Vec2, textures: &[Texture]) -> Vec3 {
+        if !self.is_emissive() {
+            return Vec3::ZERO;
+        }
+        let texel = self.emissive_tex.map_or(Vec3::ONE, |r| {
+            textures[r.index as usize].sample(r.apply(uv)).truncate()
+        });
+        self.emissive * texel
+    }
+
     /// The material's values at texture coordinates `uv`.
     pub fn at(&self, uv: Vec2, textures: &[Texture]) -> SurfacePoint {
         let read =
             |r: &Option<TextureRef>| r.map(|r| textures[r.index as usize].sample(r.apply(uv)));
         let base = self.base_color * read(&self.base_color_tex).unwrap_or(Vec4::ONE);
         let mr = read(&self.metallic_roughness_tex).unwrap_or(Vec4::ONE);
-        let emission = if self.is_emissive() {
-            self.emissive * read(&self.emissive_tex).map_or(Vec3::ONE, |t| t.truncate())
-        } else {
-            Vec3::ZERO
-        };
         SurfacePoint {
             base_color: base.truncate().clamp(Vec3::ZERO, Vec3::ONE),
             metallic: (self.metallic * mr.z).clamp(0.0, 1.0),
             roughness: (self.roughness * mr.y).clamp(0.0, 1.0),
-            emission,
+            emission: self.emission_at(uv, textures),
             specular: self.specular.clamp(0.0, 1.0),
         }
     }

@@ -80,6 +80,19 @@ pub struct HitPoint {
     pub double_sided: bool,
 }
 
+/// What a light sample needs to know about a point on an emitter ([`Scene::light_point`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LightPoint {
+    /// World position.
+    pub p: Vec3,
+    /// Unit geometric normal (front side by winding).
+    pub ng: Vec3,
+    /// Emitted radiance.
+    pub emission: Vec3,
+    /// Whether the back face emits too.
+    pub double_sided: bool,
+}
+
 impl Scene {
     /// Number of triangles.
     pub fn triangle_count(&self) -> usize {
@@ -180,6 +193,30 @@ impl Scene {
         }
     }
 
+    /// What a light sample needs of the point of emitting triangle `prim` at barycentrics
+    /// `(b1, b2)`: [`Scene::hit_point`]'s position, geometric normal, emission and
+    /// double-sidedness, the same bits, without the shading normal, the texture coordinates
+    /// (unless the emission is textured) and the rest of the material.
+    pub fn light_point(&self, prim: u32, b1: f32, b2: f32) -> LightPoint {
+        let i = prim as usize;
+        let b0 = 1.0 - b1 - b2;
+        let [a, b, c] = self.positions[i];
+        let material = &self.materials[self.material_of[i] as usize];
+        let uv = match material.emissive_tex {
+            Some(_) => {
+                let [ua, ub, uc] = self.uvs[i];
+                ua * b0 + ub * b1 + uc * b2
+            }
+            None => Vec2::ZERO,
+        };
+        LightPoint {
+            p: a * b0 + b * b1 + c * b2,
+            ng: self.geometric_normal(prim),
+            emission: material.emission_at(uv, &self.textures),
+            double_sided: material.double_sided,
+        }
+    }
+
     /// Appends a triangle with flat normals and zero texture coordinates.
     pub fn push_flat_triangle(&mut self, tri: [Vec3; 3], material: u32) {
         let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]).normalize_or_zero();
@@ -193,6 +230,74 @@ impl Scene {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A light sample's point is the hit point's position, geometric normal, emission and
+    /// sidedness, bit for bit, on plain and textured emitters and on a non-emitter.
+    #[test]
+    fn light_points_are_the_hit_points_bits() {
+        use crate::texture::{Texture, TextureRef, Wrap};
+        use glam::Vec4;
+        let mut scene = Scene::default();
+        scene.textures.push(Texture {
+            width: 3,
+            height: 2,
+            texels: (0..6)
+                .map(|i| Vec4::new(0.1 * i as f32, 0.7 - 0.1 * i as f32, 0.3, 1.0))
+                .collect(),
+            wrap_s: Wrap::Repeat,
+            wrap_t: Wrap::MirroredRepeat,
+        });
+        let emitter = |tex: Option<TextureRef>, double_sided| Material {
+            emissive: Vec3::new(2.0, 1.5, 0.25),
+            emissive_tex: tex,
+            double_sided,
+            ..Material::default()
+        };
+        scene.materials = vec![
+            emitter(None, false),
+            emitter(
+                Some(TextureRef {
+                    index: 0,
+                    transform: [[0.5, 0.2, 0.1], [-0.3, 1.5, 0.25]],
+                }),
+                true,
+            ),
+            Material::default(),
+        ];
+        for m in 0..3u32 {
+            let tri = [
+                Vec3::new(0.3 * m as f32, -1.0, 2.0),
+                Vec3::new(1.7, 0.2 + m as f32, -0.4),
+                Vec3::new(-0.9, 1.1, 0.6 * m as f32),
+            ];
+            scene.push_flat_triangle(tri, m);
+            scene.uvs[m as usize] = [
+                Vec2::new(0.1, 0.9),
+                Vec2::new(1.4, -0.3),
+                Vec2::new(0.6, 0.2),
+            ];
+        }
+        let mut k = 0u32;
+        for prim in 0..3 {
+            for _ in 0..200 {
+                k += 1;
+                let b1 = (k.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32;
+                let b2 = (1.0 - b1) * ((k.wrapping_mul(40_503) >> 4) % 4096) as f32 / 4096.0;
+                let hp = scene.hit_point(prim, b1, b2);
+                let lp = scene.light_point(prim, b1, b2);
+                let bits = |v: Vec3| v.to_array().map(f32::to_bits);
+                assert_eq!(bits(lp.p), bits(hp.p), "prim {prim} at ({b1}, {b2})");
+                assert_eq!(bits(lp.ng), bits(hp.ng));
+                assert_eq!(bits(lp.emission), bits(hp.surface.emission));
+                assert_eq!(lp.double_sided, hp.double_sided);
+            }
+        }
+        // The textured emitter's emission varies over the triangle: the texture is read.
+        let a = scene.light_point(1, 0.1, 0.1).emission;
+        let b = scene.light_point(1, 0.8, 0.1).emission;
+        assert_ne!(a, b);
+        assert_eq!(scene.light_point(2, 0.3, 0.3).emission, Vec3::ZERO);
+    }
 
     #[test]
     fn prefetching_a_hit_out_of_range_does_nothing() {
