@@ -31,6 +31,7 @@ use crate::stats::RenderStats;
 pub use observer::{DepthDone, Observer, PassDone, Silent};
 pub use path::LightSampling;
 use path::ShadingContext;
+use wavefront::PassBuffers;
 
 /// Which loop renders.
 #[derive(
@@ -401,7 +402,10 @@ pub fn render_from(
         return Ok(RenderOutput { film, stats });
     }
     // Rounds: all pixels for the first samples, then (adaptive only) the pixels whose error
-    // is still above the target, each round doubling their samples up to `spp`.
+    // is still above the target, each round doubling their samples up to `spp`. Each pass
+    // in flight keeps its path arrays from pass to pass.
+    let mut buffers: Vec<PassBuffers> = Vec::new();
+    buffers.resize_with(settings.passes_in_flight, PassBuffers::default);
     loop {
         let active = at.active.as_deref().unwrap_or(&tiles);
         let ctx = ShadingContext {
@@ -431,7 +435,8 @@ pub fn render_from(
             }
             let in_flight: u64 = ranges.iter().map(|r| r.end - r.start).sum();
             stats.totals.paths_in_flight = stats.totals.paths_in_flight.max(in_flight);
-            let rendered = render_passes(&ctx, settings, prepared, backend, &ranges, &at, observer);
+            let work = ranges.iter().cloned().zip(buffers.iter_mut()).collect();
+            let rendered = render_passes(&ctx, settings, prepared, backend, work, &at, observer);
             for (range, result) in ranges.into_iter().zip(rendered) {
                 let (samples, pass_stats) = result?;
                 stats.absorb(pass_stats);
@@ -528,11 +533,13 @@ fn check_resume(r: &Resume, settings: &RenderSettings, total: u64) -> Result<(),
     Ok(())
 }
 
-/// The pass being rendered, for reports.
-#[derive(Clone, Copy)]
+/// The pass being rendered: its paths, and what its reports need.
+#[derive(Clone)]
 pub struct Pass<'a> {
     /// Its index over the whole render.
     pub index: u64,
+    /// The numbers of its paths.
+    pub paths: std::ops::Range<u64>,
     /// Who hears of its depths.
     pub observer: &'a dyn Observer,
 }
@@ -540,42 +547,39 @@ pub struct Pass<'a> {
 /// What one pass gives: its samples in path order and its statistics.
 type PassResult = Result<(Vec<PathSample>, RenderStats), TraceError>;
 
-/// The passes of `ranges` (numbered from `at.passes`), at once when there are several, each
-/// on a thread of the current pool; results in pass order.
+/// The passes of `work` (numbered from `at.passes`: their paths, each with buffers of its
+/// own), at once when there are several, each on a thread of the current pool; results in
+/// pass order.
 fn render_passes(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     prepared: &Prepared,
     backend: &dyn TraceBackend,
-    ranges: &[std::ops::Range<u64>],
+    work: Vec<(std::ops::Range<u64>, &mut PassBuffers)>,
     at: &Position,
     observer: &dyn Observer,
 ) -> Vec<PassResult> {
-    let one = |k: usize| -> PassResult {
+    let one = |k: usize, paths, buffers: &mut PassBuffers| -> PassResult {
         let pass = Pass {
             index: at.passes + k as u64,
+            paths,
             observer,
         };
         let mut stats = RenderStats::default();
-        let samples = render_pass(
-            ctx,
-            settings,
-            prepared,
-            backend,
-            ranges[k].clone(),
-            pass,
-            &mut stats,
-        )?;
+        let samples = render_pass(ctx, settings, prepared, backend, pass, buffers, &mut stats)?;
         Ok((samples, stats))
     };
-    if ranges.len() == 1 {
-        return vec![one(0)];
+    if work.len() == 1 {
+        return work
+            .into_iter()
+            .map(|(paths, b)| one(0, paths, b))
+            .collect();
     }
-    let mut results: Vec<Option<PassResult>> = (0..ranges.len()).map(|_| None).collect();
+    let mut results: Vec<Option<PassResult>> = (0..work.len()).map(|_| None).collect();
     rayon::scope(|s| {
-        for (k, slot) in results.iter_mut().enumerate() {
+        for (k, (slot, (paths, b))) in results.iter_mut().zip(work).enumerate() {
             let one = &one;
-            s.spawn(move |_| *slot = Some(one(k)));
+            s.spawn(move |_| *slot = Some(one(k, paths, b)));
         }
     });
     results
@@ -584,18 +588,18 @@ fn render_passes(
         .collect()
 }
 
-/// One pass of the paths numbered `range` in the loop of `settings.mode`.
+/// One pass in the loop of `settings.mode`, the wavefront modes in `buffers`.
 fn render_pass(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     prepared: &Prepared,
     backend: &dyn TraceBackend,
-    range: std::ops::Range<u64>,
     pass: Pass,
+    buffers: &mut PassBuffers,
     stats: &mut RenderStats,
 ) -> Result<Vec<PathSample>, TraceError> {
     Ok(match settings.mode {
-        Mode::Classic => classic::render_pass(ctx, &prepared.bvh, range, stats),
+        Mode::Classic => classic::render_pass(ctx, &prepared.bvh, pass.paths, stats),
         Mode::Wavefront | Mode::Clustered => wavefront::render_pass(
             ctx,
             settings,
@@ -604,8 +608,8 @@ fn render_pass(
                 bounds: prepared.bounds,
                 bvh_bytes: prepared.bvh.memory_bytes(),
             },
-            range,
             pass,
+            buffers,
             stats,
         )?,
     })

@@ -19,7 +19,6 @@
 //! Ray id = path id (index in the pass): every queue entry carries it and results are
 //! written back through it, never by position in a sorted order.
 
-use std::ops::Range;
 use std::time::Instant;
 
 use glam::Vec3;
@@ -137,15 +136,40 @@ fn finish_stage<T: Copy>(
         + std::mem::size_of_val(sorted)
 }
 
-/// Renders the paths numbered `range`; returns (pixel, radiance, alpha)
-/// in path order.
+/// The arrays of a pass's paths, kept from pass to pass: a pass of a million paths holds
+/// about 250 MB of them, and arrays allocated afresh for each pass are mapped afresh, their
+/// pages faulted in and zeroed by the kernel on first write (on the Cornell box at 16 spp,
+/// four passes, 8 % of a single-threaded render's samples were the kernel's, most of them
+/// page faults writing a new pass's path states). Every pass writes every entry it reads.
+#[derive(Default)]
+pub struct PassBuffers {
+    states: Vec<PathState>,
+    rays: Vec<Ray>,
+    active: Vec<u32>,
+    alive: Vec<bool>,
+    hits: Vec<Hit>,
+    shadow_rays: Vec<Ray>,
+    shadow_value: Vec<Vec3>,
+    has_shadow: Vec<bool>,
+    occluded: Vec<bool>,
+    shadow_ids: Vec<u32>,
+}
+
+/// Clears `v` and fills it with `n` copies of `value`, in the memory it already holds.
+fn refill<T: Copy>(v: &mut Vec<T>, n: usize, value: T) {
+    v.clear();
+    v.resize(n, value);
+}
+
+/// Renders the paths of `pass` in the arrays of `buffers`; returns (pixel, radiance,
+/// alpha) in path order.
 pub fn render_pass(
     ctx: &ShadingContext,
     settings: &RenderSettings,
     backend: &dyn TraceBackend,
     facts: SceneFacts,
-    range: Range<u64>,
     pass: Pass,
+    buffers: &mut PassBuffers,
     stats: &mut RenderStats,
 ) -> Result<Vec<PathSample>, TraceError> {
     let sc = StageContext {
@@ -153,29 +177,44 @@ pub fn render_pass(
         bounds: facts.bounds,
         bvh_bytes: facts.bvh_bytes,
     };
+    let range = pass.paths.clone();
     let n = (range.end - range.start) as usize;
+
+    let PassBuffers {
+        states,
+        rays,
+        active,
+        alive,
+        hits,
+        shadow_rays,
+        shadow_value,
+        has_shadow,
+        occluded,
+        shadow_ids,
+    } = buffers;
 
     // generate
     let t = Instant::now();
-    let (mut states, mut rays): (Vec<PathState>, Vec<Ray>) =
-        range.into_par_iter().map(|p| ctx.numbered_path(p)).unzip();
+    (0..n)
+        .into_par_iter()
+        .map(|i| ctx.numbered_path(range.start + i as u64))
+        .unzip_into_vecs(states, rays);
     stats.depth(0).generate_s += t.elapsed().as_secs_f64();
 
-    let mut active: Vec<u32> = (0..n as u32).collect();
-    let mut alive = vec![true; n];
-    let mut hits = vec![Hit::MISS; n];
-    let mut shadow_rays = vec![
-        rays.first().copied().unwrap_or(Ray {
-            origin: Vec3::ZERO,
-            dir: Vec3::X,
-            t_max: 0.0
-        });
-        n
-    ];
-    let mut shadow_value = vec![Vec3::ZERO; n];
-    let mut has_shadow = vec![false; n];
-    let mut occluded = vec![false; n];
-    let mut shadow_ids: Vec<u32> = Vec::new();
+    active.clear();
+    active.extend(0..n as u32);
+    refill(alive, n, true);
+    refill(hits, n, Hit::MISS);
+    let no_ray = Ray {
+        origin: Vec3::ZERO,
+        dir: Vec3::X,
+        t_max: 0.0,
+    };
+    refill(shadow_rays, n, rays.first().copied().unwrap_or(no_ray));
+    refill(shadow_value, n, Vec3::ZERO);
+    refill(has_shadow, n, false);
+    refill(occluded, n, false);
+    shadow_ids.clear();
     let mut depth = 0u32;
     let mut peak_stage_bytes = 0usize;
     let mut depth_rays = 0u64;
@@ -188,8 +227,8 @@ pub fn render_pass(
             order_stage(
                 &sc,
                 depth == 0,
-                &rays,
-                &active,
+                rays,
+                active,
                 &mut stats.depth(depth).closest,
             )
         };
@@ -197,8 +236,8 @@ pub fn render_pass(
             Some(previous) if !shadow_ids.is_empty() => order_stage(
                 &sc,
                 false,
-                &shadow_rays,
-                &shadow_ids,
+                shadow_rays,
+                shadow_ids,
                 &mut stats.depth(previous).shadow,
             ),
             _ => (Clustering::default(), Traversal::PerRay),
@@ -211,14 +250,14 @@ pub fn render_pass(
             backend.trace_batch(
                 TraceSet {
                     traversal: closest_traversal,
-                    rays: &rays,
+                    rays,
                     order: &closest.order,
                     clusters: &closest.clusters,
                     out: &mut sorted_hits,
                 },
                 TraceSet {
                     traversal: shadow_traversal,
-                    rays: &shadow_rays,
+                    rays: shadow_rays,
                     order: &shadows.order,
                     clusters: &shadows.clusters,
                     out: &mut sorted_occluded,
@@ -229,14 +268,8 @@ pub fn render_pass(
         let mut stage_bytes = 0;
         if !active.is_empty() {
             let d = &mut stats.depth(depth).closest;
-            stage_bytes += finish_stage(
-                &closest,
-                &sorted_hits,
-                &mut hits,
-                Hit::is_hit,
-                &closest_cost,
-                d,
-            );
+            stage_bytes +=
+                finish_stage(&closest, &sorted_hits, hits, Hit::is_hit, &closest_cost, d);
             // A farm batch's time split is counted with its closest rays.
             if let Some(split) = &split {
                 d.remote.get_or_insert_default().add(split);
@@ -250,7 +283,7 @@ pub fn render_pass(
                 stage_bytes += finish_stage(
                     &shadows,
                     &sorted_occluded,
-                    &mut occluded,
+                    occluded,
                     |&o| o,
                     &shadow_cost,
                     d,
@@ -260,7 +293,7 @@ pub fn render_pass(
                 {
                     d.remote.get_or_insert_default().add(split);
                 }
-                for &id in &shadow_ids {
+                for &id in shadow_ids.iter() {
                     if !occluded[id as usize] {
                         states[id as usize].radiance += shadow_value[id as usize];
                     }
@@ -289,7 +322,7 @@ pub fn render_pass(
         // flight; a path's shadow flag is set only when it queues a shadow ray, so the
         // flags of the last depth's shadow rays are cleared first.
         let t = Instant::now();
-        for &id in &shadow_ids {
+        for &id in shadow_ids.iter() {
             has_shadow[id as usize] = false;
         }
         states
@@ -331,11 +364,8 @@ pub fn render_pass(
 
         // end: the shadow rays wait for the next batch; the paths that continue form the
         // next depth
-        shadow_ids = active
-            .iter()
-            .copied()
-            .filter(|&i| has_shadow[i as usize])
-            .collect();
+        shadow_ids.clear();
+        shadow_ids.extend(active.iter().copied().filter(|&i| has_shadow[i as usize]));
         depth_rays = active.len() as u64;
         active.retain(|&id| alive[id as usize]);
         depth += 1;
@@ -350,7 +380,7 @@ pub fn render_pass(
         + occluded.capacity()
         + n * 4
         + peak_stage_bytes;
-    for s in &states {
+    for s in states.iter() {
         stats.totals.work.add(&s.work);
     }
     let per_path = pass_bytes as f64 / n.max(1) as f64;
