@@ -202,6 +202,32 @@ fn passes_bound_the_paths_in_flight() {
     }
 }
 
+/// The memory reported per path in flight is that of the arrays the passes keep: a last
+/// pass smaller than the others (50 paths after 150) reports the room it holds for 150,
+/// about what one pass of 200 reports per path, not three times as much.
+#[test]
+fn a_small_last_pass_reports_the_memory_per_path_of_the_room_it_keeps() {
+    let prepared = Prepared::new(procedural::cornell_box().to_scene());
+    let per_path = |paths| {
+        let settings = RenderSettings {
+            width: 20,
+            height: 10,
+            spp: 1,
+            mode: Mode::Wavefront,
+            max_paths_in_flight: paths,
+            ..RenderSettings::default()
+        };
+        let (_, stats) = render_film(&prepared, &settings, 2);
+        assert_eq!(stats.totals.passes, 200u64.div_ceil(paths as u64));
+        stats.totals.bytes_per_path_in_flight
+    };
+    let (two_passes, one_pass) = (per_path(150), per_path(200));
+    assert!(
+        two_passes < 1.25 * one_pass && one_pass < 1.25 * two_passes,
+        "{two_passes} bytes per path in passes of 150 and 50, {one_pass} in one of 200"
+    );
+}
+
 /// The automatic policy over a BVH larger than the caches mixes traversals within one
 /// render: camera rays as unsorted streams, small depths unsorted ray by ray, large depths
 /// sorted into streams. The image is still the classic one, bit for bit.

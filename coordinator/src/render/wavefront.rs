@@ -137,7 +137,7 @@ fn finish_stage<T: Copy>(
 }
 
 /// The arrays of a pass's paths, kept from pass to pass: a pass of a million paths holds
-/// about 250 MB of them, and arrays allocated afresh for each pass are mapped afresh, their
+/// about 270 MB of them, and arrays allocated afresh for each pass are mapped afresh, their
 /// pages faulted in and zeroed by the kernel on first write (on the Cornell box at 16 spp,
 /// four passes, 8 % of a single-threaded render's samples were the kernel's, most of them
 /// page faults writing a new pass's path states). Every pass writes every entry it reads.
@@ -378,12 +378,13 @@ pub fn render_pass(
         + alive.capacity()
         + has_shadow.capacity()
         + occluded.capacity()
-        + n * 4
+        + (active.capacity() + shadow_ids.capacity()) * 4
         + peak_stage_bytes;
     for s in states.iter() {
         stats.totals.work.add(&s.work);
     }
-    let per_path = pass_bytes as f64 / n.max(1) as f64;
+    // Per path the arrays hold room for: a pass smaller than the one before keeps its room.
+    let per_path = pass_bytes as f64 / n.max(states.capacity()).max(1) as f64;
     stats.totals.bytes_per_path_in_flight = stats.totals.bytes_per_path_in_flight.max(per_path);
     Ok(states.iter().map(PathSample::of).collect())
 }
