@@ -91,7 +91,7 @@ fn trace_path(ctx: &ShadingContext, bvh: &Bvh, p: u64, chunk: &mut ChunkCounters
         match result.next {
             Some(next) => ray = next,
             None => {
-                chunk.work.add(&state.work);
+                chunk.work.add_path(&state.work);
                 return PathSample::of(&state);
             }
         }

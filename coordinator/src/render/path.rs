@@ -67,6 +67,29 @@ impl ShadeWork {
         self.texture_lookups += other.texture_lookups;
         self.shadow_rays_skipped += other.shadow_rays_skipped;
     }
+
+    /// Adds one path's work into `self`.
+    pub fn add_path(&mut self, path: &PathWork) {
+        self.ggx_points += u64::from(path.ggx_points);
+        self.ggx_skipped += u64::from(path.ggx_skipped);
+        self.texture_lookups += u64::from(path.texture_lookups);
+        self.shadow_rays_skipped += u64::from(path.shadow_rays_skipped);
+    }
+}
+
+/// [`ShadeWork`] of one path, counted in 32 bits (a path shades at most a few per depth):
+/// every path state carries it, and the shade stage reads and writes every live path's
+/// state at every depth.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PathWork {
+    /// See [`ShadeWork::ggx_points`].
+    pub ggx_points: u32,
+    /// See [`ShadeWork::ggx_skipped`].
+    pub ggx_skipped: u32,
+    /// See [`ShadeWork::texture_lookups`].
+    pub texture_lookups: u32,
+    /// See [`ShadeWork::shadow_rays_skipped`].
+    pub shadow_rays_skipped: u32,
 }
 
 /// The state of one path between stages; `path id` is its index in the pass.
@@ -87,7 +110,7 @@ pub struct PathState {
     /// The solid-angle pdf of the BSDF sample that made the current ray (for MIS).
     pub bsdf_pdf: f32,
     /// What its shading did and skipped so far.
-    pub work: ShadeWork,
+    pub work: PathWork,
     /// What its camera ray hit (the AOVs; zero if it missed).
     pub first: FirstHit,
 }
@@ -158,7 +181,7 @@ impl ShadingContext<'_> {
             alpha: 0.0,
             depth: 0,
             bsdf_pdf: 0.0,
-            work: ShadeWork::default(),
+            work: PathWork::default(),
             first: FirstHit::default(),
         };
         (state, self.camera.ray(x, y))
@@ -222,10 +245,9 @@ impl ShadingContext<'_> {
         } else {
             state.work.ggx_skipped += 1;
         }
-        state.work.texture_lookups += u64::from(
-            self.scene.materials[self.scene.material_of[hit.prim as usize] as usize]
-                .texture_count(),
-        );
+        state.work.texture_lookups += self.scene.materials
+            [self.scene.material_of[hit.prim as usize] as usize]
+            .texture_count();
         let wo = frame.to_local(wo_world);
         let out = bsdf.outgoing(wo);
         let key = state.key;

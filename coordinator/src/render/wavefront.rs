@@ -381,7 +381,7 @@ pub fn render_pass(
         + (active.capacity() + shadow_ids.capacity()) * 4
         + peak_stage_bytes;
     for s in states.iter() {
-        stats.totals.work.add(&s.work);
+        stats.totals.work.add_path(&s.work);
     }
     // Per path the arrays hold room for: a pass smaller than the one before keeps its room.
     let per_path = pass_bytes as f64 / n.max(states.capacity()).max(1) as f64;
