@@ -139,8 +139,9 @@ fn finish_stage<T: Copy>(
 /// The arrays of a pass's paths, kept from pass to pass: a pass of a million paths holds
 /// about 270 MB of them, and arrays allocated afresh for each pass are mapped afresh, their
 /// pages faulted in and zeroed by the kernel on first write (on the Cornell box at 16 spp,
-/// four passes, 8 % of a single-threaded render's samples were the kernel's, most of them
-/// page faults writing a new pass's path states). Every pass writes every entry it reads.
+/// four passes, 8 % of a single-threaded render's samples were the kernel's, the largest
+/// share of them page faults writing a new pass's path states). Every pass writes every
+/// entry it reads.
 #[derive(Default)]
 pub struct PassBuffers {
     states: Vec<PathState>,
