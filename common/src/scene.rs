@@ -80,6 +80,18 @@ pub struct HitPoint {
     pub double_sided: bool,
 }
 
+/// The value at barycentrics `(b1, b2)` of a triangle whose vertices carry `[a, b, c]`,
+/// `a b0 + b b1 + c b2` in that order (so every attribute of a point rounds the same way
+/// wherever it is read).
+#[inline]
+fn blend<T>([a, b, c]: [T; 3], b1: f32, b2: f32) -> T
+where
+    T: std::ops::Mul<f32, Output = T> + std::ops::Add<Output = T>,
+{
+    let b0 = 1.0 - b1 - b2;
+    a * b0 + b * b1 + c * b2
+}
+
 /// What a light sample needs to know about a point on an emitter ([`Scene::light_point`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LightPoint {
@@ -167,12 +179,9 @@ impl Scene {
     /// The point of triangle `prim` at barycentrics `(b1, b2)` with its attributes.
     pub fn hit_point(&self, prim: u32, b1: f32, b2: f32) -> HitPoint {
         let i = prim as usize;
-        let b0 = 1.0 - b1 - b2;
-        let [a, b, c] = self.positions[i];
-        let p = a * b0 + b * b1 + c * b2;
+        let p = blend(self.positions[i], b1, b2);
         let ng = self.geometric_normal(prim);
-        let [na, nb, nc] = self.normals[i];
-        let ns = (na * b0 + nb * b1 + nc * b2).normalize_or_zero();
+        let ns = blend(self.normals[i], b1, b2).normalize_or_zero();
         let ns = if ns == Vec3::ZERO || !ns.is_finite() {
             ng
         } else if ns.dot(ng) < 0.0 {
@@ -180,8 +189,7 @@ impl Scene {
         } else {
             ns
         };
-        let [ua, ub, uc] = self.uvs[i];
-        let uv = ua * b0 + ub * b1 + uc * b2;
+        let uv = blend(self.uvs[i], b1, b2);
         let material = &self.materials[self.material_of[i] as usize];
         HitPoint {
             p,
@@ -199,18 +207,13 @@ impl Scene {
     /// (unless the emission is textured) and the rest of the material.
     pub fn light_point(&self, prim: u32, b1: f32, b2: f32) -> LightPoint {
         let i = prim as usize;
-        let b0 = 1.0 - b1 - b2;
-        let [a, b, c] = self.positions[i];
         let material = &self.materials[self.material_of[i] as usize];
         let uv = match material.emissive_tex {
-            Some(_) => {
-                let [ua, ub, uc] = self.uvs[i];
-                ua * b0 + ub * b1 + uc * b2
-            }
+            Some(_) => blend(self.uvs[i], b1, b2),
             None => Vec2::ZERO,
         };
         LightPoint {
-            p: a * b0 + b * b1 + c * b2,
+            p: blend(self.positions[i], b1, b2),
             ng: self.geometric_normal(prim),
             emission: material.emission_at(uv, &self.textures),
             double_sided: material.double_sided,
