@@ -534,7 +534,6 @@ fn check_resume(r: &Resume, settings: &RenderSettings, total: u64) -> Result<(),
 }
 
 /// The pass being rendered: its paths, and what its reports need.
-#[derive(Clone)]
 pub struct Pass<'a> {
     /// Its index over the whole render.
     pub index: u64,

@@ -178,7 +178,7 @@ pub fn render_pass(
         bounds: facts.bounds,
         bvh_bytes: facts.bvh_bytes,
     };
-    let range = pass.paths.clone();
+    let range = pass.paths;
     let n = (range.end - range.start) as usize;
 
     let PassBuffers {
