@@ -5,7 +5,9 @@
 //!
 //! Traversal tests a leaf's triangles four at a time ([`ShearedRay::intersect4`], glam's
 //! `Vec4`, SSE2 on x86_64): lane by lane the same operations as the one-triangle test, in the
-//! same order, so each lane's answer is [`ShearedRay::intersect`]'s bit for bit.
+//! same order, so each lane's answer is [`ShearedRay::intersect`]'s bit for bit. The
+//! ray-per-lane stream tests many rays against one triangle the same way, each lane with its
+//! own ray's shear ([`ShearedRay::axes`], [`ShearedRay::shear`]; `bvh/stream/lanes.rs`).
 
 use glam::{Vec3, Vec4};
 
@@ -52,6 +54,18 @@ impl ShearedRay {
             sy: d[ky] / d[kz],
             sz: 1.0 / d[kz],
         }
+    }
+
+    /// The scene axes that the shear maps to x, y and z (`kx`, `ky`, `kz`).
+    #[inline(always)]
+    pub fn axes(&self) -> [usize; 3] {
+        [self.kx, self.ky, self.kz]
+    }
+
+    /// The shear's constants: `d[kx] / d[kz]`, `d[ky] / d[kz]` and `1 / d[kz]`.
+    #[inline(always)]
+    pub fn shear(&self) -> [f32; 3] {
+        [self.sx, self.sy, self.sz]
     }
 
     /// The hit distance and the barycentrics `(t, b1, b2)` of the triangle `(p0, p1, p2)`, if

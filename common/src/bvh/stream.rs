@@ -104,9 +104,22 @@ pub struct StreamScratch {
     /// benchmark scene's depth-1 rays, 1.07-1.25 times on the smaller scenes (`bench
     /// --rays-only`; BENCHMARKS.md).
     pub ray_lanes: bool,
+    /// Whether the ray-per-lane stream (`ray_lanes`) tests the rays of a list that reaches
+    /// a leaf a ray per lane as well, a triangle at a time (the default); false tests them
+    /// one by one, four triangles at a time, as the other filters do, for the benchmark's
+    /// comparison. Either way the results are the same bits. On a Zen 5 sixteen lanes
+    /// traced 1.01-1.08 times as fast on the 5 M-triangle benchmark scene's depth-1 rays
+    /// and 0.99-1.04 on its depth-2 rays, six rounds each: the leaf lists make a third of a
+    /// stream's triangle tests but a small part of its time (`bench --rays-only`;
+    /// BENCHMARKS.md).
+    pub leaf_lanes: bool,
     /// The sixteen-lane token, when this CPU has AVX-512.
     #[cfg(target_arch = "x86_64")]
     simd16: Option<V4>,
+    /// Each ray's shear constants and, in the bits of the fourth, its shear's axes
+    /// (`lanes::axes_code`), for the leaf lists of `stream/lanes.rs`.
+    #[cfg(target_arch = "x86_64")]
+    shears: Vec<[f32; 4]>,
     /// The lists of `stream/lanes.rs`, column by column.
     #[cfg(target_arch = "x86_64")]
     columns: lanes::Columns,
@@ -385,8 +398,11 @@ impl Default for StreamScratch {
             #[cfg(target_arch = "x86_64")]
             simd: wide_avx::token(),
             ray_lanes: true,
+            leaf_lanes: true,
             #[cfg(target_arch = "x86_64")]
             simd16: lanes::token(),
+            #[cfg(target_arch = "x86_64")]
+            shears: Vec::new(),
             #[cfg(target_arch = "x86_64")]
             columns: lanes::Columns::default(),
             tally: StreamTally::default(),

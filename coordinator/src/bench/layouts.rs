@@ -167,7 +167,8 @@ pub struct BoundsRound {
     /// The clustering's streams, the second of two traces of each cluster.
     pub hot_stream: f64,
     /// The clustering's streams with the default filter, traced whole, in turn with
-    /// `pair_stream`, `portable_stream`, `undeferred_stream` and `gathered_stream` (each
+    /// `pair_stream`, `portable_stream`, `undeferred_stream`, `gathered_stream` and
+    /// `ray_leaf_stream` (each
     /// round starting one later). Like every stream of this table but the last, their rays
     /// are read in sequence, copied into cluster order first.
     pub default_stream: f64,
@@ -183,6 +184,9 @@ pub struct BoundsRound {
     /// The clustering's streams gathering each cluster's rays by id from the rays in the
     /// order they were made, as a render's streams gather them from its paths.
     pub gathered_stream: f64,
+    /// The clustering's streams testing the rays of a list that reaches a leaf one at a
+    /// time ([`StreamScratch::leaf_lanes`] off).
+    pub ray_leaf_stream: f64,
     /// How many rays the default filter tests per instruction, a ray per lane: 16 where the
     /// CPU has AVX-512, 8 where it has AVX2; 0 where it is `pair_stream`'s filter.
     pub ray_lanes: usize,
@@ -300,8 +304,8 @@ fn bounds(
                 });
             })
         };
-        // The three filters, the streams that defer nothing and those that gather their
-        // rays in turn, each round starting one later, so that none is always the one
+        // The three filters, the streams that defer nothing, those that gather their rays
+        // and those that test leaf lists a ray at a time in turn, each round starting one later, so that none is always the one
         // traced right after the per-ray traces. All in the one scratch, switched: in a
         // full run, traced with a scratch of its own, the Cornell box's streams, doing the
         // same work, ran 4-5 % faster in every round.
@@ -310,13 +314,14 @@ fn bounds(
             scratch.pair_filter,
             scratch.defer_to_descents,
         );
-        let mut variants = [0.0; 5];
-        for k in 0..5 {
-            let v = (k + round) % 5;
+        let mut variants = [0.0; 6];
+        for k in 0..6 {
+            let v = (k + round) % 6;
             match v {
                 1 => scratch.ray_lanes = false,
                 2 => (scratch.ray_lanes, scratch.pair_filter) = (false, false),
                 3 => scratch.defer_to_descents = false,
+                5 => scratch.leaf_lanes = false,
                 _ => {}
             }
             variants[v] = if v == 4 {
@@ -329,6 +334,7 @@ fn bounds(
                 scratch.pair_filter,
                 scratch.defer_to_descents,
             ) = defaults;
+            scratch.leaf_lanes = true;
         }
         let [
             default_stream,
@@ -336,6 +342,7 @@ fn bounds(
             portable_stream,
             undeferred_stream,
             gathered_stream,
+            ray_leaf_stream,
         ] = variants;
         let (mut cold_stream, mut hot_stream) = (0.0, 0.0);
         each_cluster(clustering, &seq, &mut out, |ids, out| {
@@ -360,6 +367,7 @@ fn bounds(
             pair_stream: rate(pair_stream),
             undeferred_stream: rate(undeferred_stream),
             gathered_stream: rate(gathered_stream),
+            ray_leaf_stream: rate(ray_leaf_stream),
             ray_lanes: scratch.ray_lanes_width(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,

@@ -13,20 +13,25 @@
 //! entry distances are the same bits, and the traversal (lists, order of children, hand-off
 //! to per-ray descents, leaves, counters) is the same as the stream's.
 //!
+//! A list that reaches a leaf is tested a ray per lane too, against one of the leaf's
+//! triangles at a time (`leaf_list`), where the other filters test each ray on its own
+//! against the leaf's triangles four at a time. A leaf holds about two triangles, so that
+//! test fills half its lanes; here a list fills every lane but the last vector's.
+//!
 //! A ray that does not move along some axis is traced from the root by a per-ray descent
 //! instead: the node test decides such an axis by comparisons, not through `1/0`.
 //!
 //! [`PreparedRay`]: crate::bvh::PreparedRay
 
 use pulp::x86::{V3, V4};
-use std::arch::x86_64::{__m256, __m256i, __m512, __m512i, _CMP_LE_OQ};
+use std::arch::x86_64::{__m256, __m256i, __m512, __m512i, _CMP_EQ_OQ, _CMP_LE_OQ, _CMP_LT_OQ};
 
 use pulp::{Simd, WithSimd, cast};
 
-use super::{StreamScratch, StreamTree, advance, hand_off, prepare, unsplit};
+use super::{FINISHED, StreamScratch, StreamTree, advance, hand_off, prepare, unsplit};
 use crate::bvh::wide::{self, Node4, WIDEN};
-use crate::bvh::{Slices, TraceCounters, Tree};
-use crate::ray::Ray;
+use crate::bvh::{BLOCK, Slices, TraceCounters, Tree};
+use crate::ray::{Hit, Ray};
 
 /// How many rays the widest vector holds, and so how far beyond a list every column reaches.
 const MAX_LANES: usize = 16;
@@ -46,14 +51,26 @@ pub(in crate::bvh) trait Lanes: Simd {
     /// as one vector wait for the stores to reach the cache (the loads cannot be forwarded
     /// from narrower stores).
     fn by_lane(self, lane: impl Fn(usize) -> f32) -> Self::F;
+    fn add(self, a: Self::F, b: Self::F) -> Self::F;
     fn sub(self, a: Self::F, b: Self::F) -> Self::F;
     fn mul(self, a: Self::F, b: Self::F) -> Self::F;
+    fn div(self, a: Self::F, b: Self::F) -> Self::F;
     /// The lane-wise `minps`/`maxps` (the second operand where either is NaN), as in the
     /// one-ray test.
     fn min(self, a: Self::F, b: Self::F) -> Self::F;
     fn max(self, a: Self::F, b: Self::F) -> Self::F;
     /// The lanes where `a <= b` (ordered, so false where either is NaN).
     fn le(self, a: Self::F, b: Self::F) -> u32;
+    /// The lanes where `a < b` (ordered).
+    fn lt(self, a: Self::F, b: Self::F) -> u32;
+    /// The lanes where `a == b` (ordered).
+    fn eq(self, a: Self::F, b: Self::F) -> u32;
+    /// The lanes of `a` that `mask` selects, and of `b` elsewhere.
+    fn select(self, mask: u32, a: Self::F, b: Self::F) -> Self::F;
+    /// The lanes whose bits, read as an integer, have bit `bit` set.
+    fn bit_set(self, v: Self::F, bit: u32) -> u32;
+    /// Writes the `LANES` lanes of `v` to the first entries of `out`.
+    fn store(self, v: Self::F, out: &mut [f32; MAX_LANES]);
     /// Writes the lanes of `v` that `mask` selects, in lane order, to `col` from `at`; what
     /// it writes in the `LANES` entries after them is unspecified.
     fn compress(self, mask: u32, v: Self::F, col: &mut [f32], at: usize);
@@ -118,6 +135,11 @@ impl Lanes for V4 {
     }
 
     #[inline(always)]
+    fn add(self, a: __m512, b: __m512) -> __m512 {
+        self.avx512f._mm512_add_ps(a, b)
+    }
+
+    #[inline(always)]
     fn sub(self, a: __m512, b: __m512) -> __m512 {
         self.avx512f._mm512_sub_ps(a, b)
     }
@@ -125,6 +147,11 @@ impl Lanes for V4 {
     #[inline(always)]
     fn mul(self, a: __m512, b: __m512) -> __m512 {
         self.avx512f._mm512_mul_ps(a, b)
+    }
+
+    #[inline(always)]
+    fn div(self, a: __m512, b: __m512) -> __m512 {
+        self.avx512f._mm512_div_ps(a, b)
     }
 
     #[inline(always)]
@@ -140,6 +167,33 @@ impl Lanes for V4 {
     #[inline(always)]
     fn le(self, a: __m512, b: __m512) -> u32 {
         u32::from(self.avx512f._mm512_cmp_ps_mask::<_CMP_LE_OQ>(a, b))
+    }
+
+    #[inline(always)]
+    fn lt(self, a: __m512, b: __m512) -> u32 {
+        u32::from(self.avx512f._mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b))
+    }
+
+    #[inline(always)]
+    fn eq(self, a: __m512, b: __m512) -> u32 {
+        u32::from(self.avx512f._mm512_cmp_ps_mask::<_CMP_EQ_OQ>(a, b))
+    }
+
+    #[inline(always)]
+    fn select(self, mask: u32, a: __m512, b: __m512) -> __m512 {
+        self.avx512f._mm512_mask_blend_ps(mask as u16, b, a)
+    }
+
+    #[inline(always)]
+    fn bit_set(self, v: __m512, bit: u32) -> u32 {
+        let avx512f = self.avx512f;
+        let bits = avx512f._mm512_castps_si512(v);
+        u32::from(avx512f._mm512_test_epi32_mask(bits, avx512f._mm512_set1_epi32(1 << bit)))
+    }
+
+    #[inline(always)]
+    fn store(self, v: __m512, out: &mut [f32; MAX_LANES]) {
+        *out = cast(v);
     }
 
     #[inline(always)]
@@ -209,6 +263,11 @@ impl Lanes for V3 {
     }
 
     #[inline(always)]
+    fn add(self, a: __m256, b: __m256) -> __m256 {
+        self.avx._mm256_add_ps(a, b)
+    }
+
+    #[inline(always)]
     fn sub(self, a: __m256, b: __m256) -> __m256 {
         self.avx._mm256_sub_ps(a, b)
     }
@@ -216,6 +275,11 @@ impl Lanes for V3 {
     #[inline(always)]
     fn mul(self, a: __m256, b: __m256) -> __m256 {
         self.avx._mm256_mul_ps(a, b)
+    }
+
+    #[inline(always)]
+    fn div(self, a: __m256, b: __m256) -> __m256 {
+        self.avx._mm256_div_ps(a, b)
     }
 
     #[inline(always)]
@@ -232,6 +296,42 @@ impl Lanes for V3 {
     fn le(self, a: __m256, b: __m256) -> u32 {
         let avx = self.avx;
         avx._mm256_movemask_ps(avx._mm256_cmp_ps::<_CMP_LE_OQ>(a, b)) as u32
+    }
+
+    #[inline(always)]
+    fn lt(self, a: __m256, b: __m256) -> u32 {
+        let avx = self.avx;
+        avx._mm256_movemask_ps(avx._mm256_cmp_ps::<_CMP_LT_OQ>(a, b)) as u32
+    }
+
+    #[inline(always)]
+    fn eq(self, a: __m256, b: __m256) -> u32 {
+        let avx = self.avx;
+        avx._mm256_movemask_ps(avx._mm256_cmp_ps::<_CMP_EQ_OQ>(a, b)) as u32
+    }
+
+    #[inline(always)]
+    fn select(self, mask: u32, a: __m256, b: __m256) -> __m256 {
+        // Lane `l` of the blend's mask is all ones where bit `l` of `mask` is set.
+        let bits: __m256i = cast([1u32, 2, 4, 8, 16, 32, 64, 128]);
+        let (avx, avx2) = (self.avx, self.avx2);
+        let set = avx2._mm256_and_si256(avx._mm256_set1_epi32(mask as i32), bits);
+        let lanes = avx2._mm256_cmpeq_epi32(set, bits);
+        avx._mm256_blendv_ps(b, a, avx._mm256_castsi256_ps(lanes))
+    }
+
+    #[inline(always)]
+    fn bit_set(self, v: __m256, bit: u32) -> u32 {
+        let (avx, avx2) = (self.avx, self.avx2);
+        let bit = avx._mm256_set1_epi32(1 << bit);
+        let set = avx2._mm256_and_si256(avx._mm256_castps_si256(v), bit);
+        avx._mm256_movemask_ps(avx._mm256_castsi256_ps(avx2._mm256_cmpeq_epi32(set, bit))) as u32
+    }
+
+    #[inline(always)]
+    fn store(self, v: __m256, out: &mut [f32; MAX_LANES]) {
+        let v: [f32; 8] = cast(v);
+        out[..8].copy_from_slice(&v);
     }
 
     #[inline(always)]
@@ -344,6 +444,11 @@ impl<S: Lanes> Run<'_, S> {
         };
         let n = ids.len();
         s.columns.at_least(n);
+        s.shears.clear();
+        s.shears.extend(s.prepared.iter().map(|pr| {
+            let [sx, sy, sz] = pr.sheared.shear();
+            [sx, sy, sz, axes_code(pr.sheared.axes())]
+        }));
         // The root's list: every ray that moves along all three axes.
         let mut len = 0;
         for i in 0..n {
@@ -366,6 +471,10 @@ impl<S: Lanes> Run<'_, S> {
         }
         while let Some((child, count, start, len)) = s.stack.pop() {
             let list = start as usize..(start + len) as usize;
+            if count > 0 && s.leaf_lanes {
+                leaf_list(simd, bvh, s, counters, any_hit, (child, count), list);
+                continue;
+            }
             if count > 0 || list.len() < s.solo_below {
                 let mut any = false;
                 for k in list {
@@ -389,6 +498,227 @@ impl<S: Lanes> Run<'_, S> {
         }
         advance(bvh, s, counters, any_hit, false);
     }
+}
+
+/// Tests the live rays of the list `list` against the leaf `(first, count)`'s triangles,
+/// a ray per lane and a triangle at a time, in the leaf's order: each lane makes
+/// [`ShearedRay::intersect`]'s operations in its order with its own ray's shear, so each
+/// ray's hits, and its best hit after each triangle, are the same bits as the one-ray leaf
+/// test's (`Slices::leaf`), which tests the triangles four at a time against the distance
+/// it met the leaf with but accepts a hit only if it is still no farther than the best.
+/// Counts what the one-ray test counts.
+///
+/// [`ShearedRay::intersect`]: crate::intersect::ShearedRay::intersect
+#[inline(always)]
+fn leaf_list<S: Lanes>(
+    simd: S,
+    bvh: &Slices,
+    s: &mut StreamScratch,
+    counters: &mut TraceCounters,
+    any_hit: bool,
+    (first, count): (u32, u16),
+    list: std::ops::Range<usize>,
+) {
+    let StreamScratch {
+        columns: cols,
+        shears,
+        best,
+        tally,
+        ..
+    } = s;
+    let (slots, tests) = (
+        first as usize..first as usize + usize::from(count),
+        u64::from(count),
+    );
+    let (zero, one, widen) = (simd.splat(0.0), simd.splat(1.0), simd.splat(WIDEN));
+    // The stream has rays, or it would have no list.
+    let last = best.len() - 1;
+    let mut any = false;
+    for k in list.clone().step_by(S::LANES) {
+        let in_list = u32::MAX >> (32 - (list.end - k).min(S::LANES));
+        // A lane past the list's end reads whatever ray the column holds there (clamped to
+        // one of this stream's), and is then masked out of `live`.
+        let rays = &cols.ray[k..k + S::LANES];
+        let ray = |l: usize| (rays[l] as usize).min(last);
+        let mut t_max = simd.by_lane(|l| best[ray(l)].t);
+        let near = simd.load(&cols.near, k);
+        // As the one-ray stream skips a ray: `near > t · WIDEN`.
+        let mut live = in_list & !simd.lt(simd.mul(t_max, widen), near);
+        if live == 0 {
+            continue;
+        }
+        any = true;
+        let live_rays = u64::from(live.count_ones());
+        tally.leaf_rays += live_rays;
+        tally.leaf_tri_tests += live_rays * tests;
+        counters.tri_tests += live_rays * tests;
+        let shear = |j: usize| simd.by_lane(|l| shears[ray(l)][j]);
+        let code = shear(3);
+        let shear = [shear(0), shear(1), shear(2)];
+        let on = [0, 1, 2].map(|j| [simd.bit_set(code, 2 * j), simd.bit_set(code, 2 * j + 1)]);
+        let first_live = shears[ray(live.trailing_zeros() as usize)][3].to_bits();
+        let axes = Axes {
+            on,
+            same: on
+                .iter()
+                .flatten()
+                .all(|&m| m & live == live || m & live == 0)
+                .then(|| axes_of(first_live)),
+        };
+        let [ox, oy, oz] = &cols.origin;
+        let o = [simd.load(ox, k), simd.load(oy, k), simd.load(oz, k)];
+        let o = along(simd, &axes.on, o);
+        for slot in slots.clone() {
+            let (block, tri) = (&bvh.blocks[slot / BLOCK], slot % BLOCK);
+            // Each vertex relative to each lane's origin, along its shear axes.
+            let a = relative(simd, &axes, o, &block.v[0], tri);
+            let b = relative(simd, &axes, o, &block.v[1], tri);
+            let c = relative(simd, &axes, o, &block.v[2], tri);
+            let ax = simd.sub(a[0], simd.mul(shear[0], a[2]));
+            let ay = simd.sub(a[1], simd.mul(shear[1], a[2]));
+            let bx = simd.sub(b[0], simd.mul(shear[0], b[2]));
+            let by = simd.sub(b[1], simd.mul(shear[1], b[2]));
+            let cx = simd.sub(c[0], simd.mul(shear[0], c[2]));
+            let cy = simd.sub(c[1], simd.mul(shear[1], c[2]));
+            let mut u = simd.sub(simd.mul(cx, by), simd.mul(cy, bx));
+            let mut v = simd.sub(simd.mul(ax, cy), simd.mul(ay, cx));
+            let mut w = simd.sub(simd.mul(bx, ay), simd.mul(by, ax));
+            // As in the one-ray test, in double precision where a product rounded to zero.
+            let mut edges = live & (simd.eq(u, zero) | simd.eq(v, zero) | simd.eq(w, zero));
+            if edges != 0 {
+                let (ax, ay) = (lanes(simd, ax), lanes(simd, ay));
+                let (bx, by) = (lanes(simd, bx), lanes(simd, by));
+                let (cx, cy) = (lanes(simd, cx), lanes(simd, cy));
+                let (mut us, mut vs, mut ws) = (lanes(simd, u), lanes(simd, v), lanes(simd, w));
+                while edges != 0 {
+                    let l = edges.trailing_zeros() as usize;
+                    edges &= edges - 1;
+                    let (ax, ay) = (f64::from(ax[l]), f64::from(ay[l]));
+                    let (bx, by) = (f64::from(bx[l]), f64::from(by[l]));
+                    let (cx, cy) = (f64::from(cx[l]), f64::from(cy[l]));
+                    us[l] = (cx * by - cy * bx) as f32;
+                    vs[l] = (ax * cy - ay * cx) as f32;
+                    ws[l] = (bx * ay - by * ax) as f32;
+                }
+                (u, v, w) = (simd.load(&us, 0), simd.load(&vs, 0), simd.load(&ws, 0));
+            }
+            let outside = (simd.lt(u, zero) | simd.lt(v, zero) | simd.lt(w, zero))
+                & (simd.lt(zero, u) | simd.lt(zero, v) | simd.lt(zero, w));
+            let det = simd.add(simd.add(u, v), w);
+            let (az, bz, cz) = (
+                simd.mul(shear[2], a[2]),
+                simd.mul(shear[2], b[2]),
+                simd.mul(shear[2], c[2]),
+            );
+            let inv_det = simd.div(one, det);
+            let uvw = simd.add(simd.add(simd.mul(u, az), simd.mul(v, bz)), simd.mul(w, cz));
+            let t = simd.mul(uvw, inv_det);
+            // A NaN `t` fails both comparisons, as it fails the one-triangle test.
+            let mut hits =
+                live & !outside & !simd.eq(det, zero) & simd.lt(zero, t) & simd.le(t, t_max);
+            if hits == 0 {
+                continue;
+            }
+            let (ts, b1, b2) = (
+                lanes(simd, t),
+                lanes(simd, simd.mul(v, inv_det)),
+                lanes(simd, simd.mul(w, inv_det)),
+            );
+            let prim = block.prim[tri];
+            let mut better = 0;
+            while hits != 0 {
+                let l = hits.trailing_zeros() as usize;
+                hits &= hits - 1;
+                let (t, best) = (ts[l], &mut best[ray(l)]);
+                if t <= best.t && (t < best.t || prim < best.prim) {
+                    *best = Hit {
+                        t,
+                        prim,
+                        u: b1[l],
+                        v: b2[l],
+                    };
+                    if any_hit {
+                        best.t = FINISHED;
+                    }
+                    better |= 1 << l;
+                }
+            }
+            if any_hit {
+                live &= !better;
+            } else {
+                t_max = simd.select(better, t, t_max);
+            }
+        }
+    }
+    tally.leaf_lists += u64::from(any);
+}
+
+/// The coordinates of `p` (a point per lane, or one splatted) along each lane's shear axes:
+/// lane `l` of entry `j` is `p[a][l]` for the scene axis `a` that lane's shear maps to its
+/// `j` (`on[j][a]` for `a` 0 and 1, else 2).
+#[inline(always)]
+fn along<S: Lanes>(simd: S, on: &[[u32; 2]; 3], p: [S::F; 3]) -> [S::F; 3] {
+    let axis = |j: usize| simd.select(on[j][0], p[0], simd.select(on[j][1], p[1], p[2]));
+    [axis(0), axis(1), axis(2)]
+}
+
+/// Which scene axis each lane's shear maps to its x, y and z: `on[j][a]` are the lanes
+/// that map axis `a` (0 or 1; else 2) to their `j`, and `same` the axes of them all where
+/// the lanes in play share them.
+struct Axes {
+    on: [[u32; 2]; 3],
+    same: Option<[usize; 3]>,
+}
+
+/// A shear's axes as [`Axes::on`] reads them, in the bits of a float: bit `2j` where it maps
+/// axis 0 to its `j`, bit `2j + 1` where it maps axis 1.
+fn axes_code(axes: [usize; 3]) -> f32 {
+    let code = (0..3).fold(0, |code, j| {
+        code | u32::from(axes[j] == 0) << (2 * j) | u32::from(axes[j] == 1) << (2 * j + 1)
+    });
+    f32::from_bits(code)
+}
+
+/// The axes whose [`axes_code`] is `code`.
+#[inline(always)]
+fn axes_of(code: u32) -> [usize; 3] {
+    let axis = |j: u32| match code >> (2 * j) & 3 {
+        1 => 0,
+        2 => 1,
+        _ => 2,
+    };
+    [axis(0), axis(1), axis(2)]
+}
+
+/// Triangle `tri` of a block's vertex `p` (its coordinates by axis, four triangles a
+/// vector) relative to each lane's origin `o`, along each lane's shear axes (`o` already
+/// is).
+#[inline(always)]
+fn relative<S: Lanes>(
+    simd: S,
+    axes: &Axes,
+    o: [S::F; 3],
+    p: &[glam::Vec4; 3],
+    tri: usize,
+) -> [S::F; 3] {
+    let splat = |axis: usize| simd.splat(p[axis].as_ref()[tri]);
+    let p = match axes.same {
+        Some([kx, ky, kz]) => [splat(kx), splat(ky), splat(kz)],
+        None => along(simd, &axes.on, [splat(0), splat(1), splat(2)]),
+    };
+    [
+        simd.sub(p[0], o[0]),
+        simd.sub(p[1], o[1]),
+        simd.sub(p[2], o[2]),
+    ]
+}
+
+/// The lanes of `x` as an array.
+#[inline(always)]
+fn lanes<S: Lanes>(simd: S, x: S::F) -> [f32; MAX_LANES] {
+    let mut out = [0.0; MAX_LANES];
+    simd.store(x, &mut out);
+    out
 }
 
 /// Filters the list `list` through `node`: writes each child's surviving rays into a list
@@ -485,10 +815,189 @@ fn filter<S: Lanes>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bvh::stream::StreamTally;
+    use crate::bvh::stream::{SOLO_BELOW, StreamTally};
     use crate::bvh::{Bvh, hard_rays};
+    use crate::intersect::ShearedRay;
     use crate::procedural::cornell_spheres;
     use crate::ray::Hit;
+    use glam::Vec3;
+
+    /// The closest hits and the occlusions of each batch's rays (the rays and the ids of one
+    /// stream), traced a stream a batch with `s`, in sixteen lanes where the CPU has AVX-512
+    /// unless not `sixteen`; and the counters, and `s` after.
+    fn trace_streams<'a>(
+        bvh: &Bvh,
+        mut s: StreamScratch,
+        sixteen: bool,
+        batches: impl Iterator<Item = (&'a [Ray], &'a [u32])>,
+    ) -> ((Vec<Hit>, Vec<bool>), TraceCounters, StreamScratch) {
+        if !sixteen {
+            s.simd16 = None;
+        }
+        let mut counters = TraceCounters::default();
+        let (mut hits, mut blocked) = (Vec::new(), Vec::new());
+        for (rays, ids) in batches {
+            let mut h = vec![Hit::MISS; ids.len()];
+            bvh.closest_stream(rays, ids, &mut h, &mut counters, &mut s);
+            hits.extend(h);
+            let mut b = vec![false; ids.len()];
+            bvh.occluded_stream(rays, ids, &mut b, &mut counters, &mut s);
+            blocked.extend(b);
+        }
+        ((hits, blocked), counters, s)
+    }
+
+    /// The hits as bits, so that `-0.0` and `0.0` differ.
+    fn bits(hits: &[Hit]) -> Vec<[u32; 4]> {
+        hits.iter()
+            .map(|h| [h.t.to_bits(), h.prim, h.u.to_bits(), h.v.to_bits()])
+            .collect()
+    }
+
+    /// A floor of squares split along their diagonals (some triangles twice, so that two
+    /// hits tie) under a ceiling, seen by clusters of rays from a small region: through the
+    /// floor's vertices and edge midpoints, grazing it, and up to the ceiling, so that one
+    /// list mixes shears that map different axes to z, and both signs. The directions are
+    /// dyadic, not unit length, so that the shears are exact and a ray through an edge
+    /// makes a product exactly zero, which the one-ray test decides in double precision.
+    /// Every leaf is reached by a list (no hand-off) or with the default hand-off; tested a
+    /// ray per lane, sixteen and eight lanes, the lists give the same closest hits and
+    /// occlusions, node and triangle tests and tally as tested a ray at a time.
+    #[test]
+    fn leaf_lists_tested_a_ray_per_lane_hit_what_a_ray_at_a_time_hits() {
+        use crate::rng::PathKey;
+        let mut tris = Vec::new();
+        let mut twice = Vec::new();
+        for i in 0..16 {
+            for j in 0..16 {
+                let p = |di: f32, dj: f32| {
+                    Vec3::new(
+                        (i as f32 + di) * 0.5 - 4.0,
+                        (j as f32 + dj) * 0.5 - 4.0,
+                        0.0,
+                    )
+                };
+                tris.push([p(0.0, 0.0), p(1.0, 0.0), p(1.0, 1.0)]);
+                if (i + j) % 5 == 0 {
+                    twice.push(tris.len() as u32 - 1);
+                    tris.push(tris[tris.len() - 1]);
+                }
+                tris.push([p(0.0, 0.0), p(1.0, 1.0), p(0.0, 1.0)]);
+            }
+        }
+        let ceiling = |x: f32, y: f32| Vec3::new(x, y, 3.0);
+        tris.push([ceiling(-8.0, -8.0), ceiling(8.0, -8.0), ceiling(8.0, 8.0)]);
+        tris.push([ceiling(-8.0, -8.0), ceiling(8.0, 8.0), ceiling(-8.0, 8.0)]);
+        let bvh = Bvh::build(&tris);
+        // A multiple of 1/16 from 1/16 to `n`/16, never zero.
+        let step = |k: &PathKey, dim: u32, n: f32| (k.uniform(0, dim) * n).floor() / 16.0 + 0.0625;
+        let mut clusters = Vec::new();
+        let mut mixed = 0;
+        for c in 0..24u32 {
+            let g = PathKey::new(41, c, 0);
+            let height = [1.0, 2.0][c as usize % 2];
+            let base = Vec3::new(step(&g, 0, 32.0) - 1.0, step(&g, 1, 32.0) - 1.0, height);
+            let corner = Vec3::new(
+                (g.uniform(0, 2) * 12.0).floor() * 0.5 - 3.0,
+                (g.uniform(0, 3) * 12.0).floor() * 0.5 - 3.0,
+                0.0,
+            );
+            let rays: Vec<Ray> = (0..400u32)
+                .map(|r| {
+                    let k = PathKey::new(42, c, r);
+                    // Off the sixteenths by half of one, so that no ray to a vertex or a
+                    // midpoint runs along an axis.
+                    let origin =
+                        base + Vec3::new(step(&k, 0, 4.0), step(&k, 1, 4.0), 0.0) + 1.0 / 32.0;
+                    // One of the cluster's 16 vertices of the floor, or the midpoint of an
+                    // edge beside it.
+                    let vertex = corner
+                        + Vec3::new(
+                            (k.uniform(0, 2) * 4.0).floor() * 0.5,
+                            (k.uniform(0, 3) * 4.0).floor() * 0.5,
+                            0.0,
+                        );
+                    let dir = match r % 5 {
+                        0 => vertex - origin,
+                        1 => vertex + Vec3::new(0.25, 0.0, 0.0) - origin,
+                        2 => vertex + Vec3::new(0.25, 0.25, 0.0) - origin,
+                        3 => Vec3::new(
+                            [2.0, -2.0, 4.0, -4.0][r as usize / 5 % 4],
+                            step(&k, 4, 16.0) - 0.53125,
+                            -1.0,
+                        ),
+                        _ => Vec3::new(
+                            step(&k, 4, 16.0) - 0.53125,
+                            step(&k, 5, 16.0) - 0.53125,
+                            1.0,
+                        ),
+                    };
+                    let t_max = [f32::INFINITY, 1.0, 0.5][r as usize % 3];
+                    Ray { origin, dir, t_max }
+                })
+                .collect();
+            let axes: Vec<_> = rays.iter().map(|r| ShearedRay::new(r).axes()).collect();
+            mixed += usize::from(axes.iter().any(|a| *a != axes[0]));
+            clusters.push(rays);
+        }
+        assert!(mixed >= 20, "clusters of mixed shears: {mixed}");
+        let (mut edges, mut ties) = (0, 0);
+        for solo_below in [0, SOLO_BELOW] {
+            let ids: Vec<u32> = (0..400).collect();
+            let trace = |leaf_lanes: bool, sixteen: bool| {
+                let s = StreamScratch {
+                    leaf_lanes,
+                    solo_below,
+                    ..StreamScratch::default()
+                };
+                let batches = clusters.iter().map(|rays| (&rays[..], &ids[..]));
+                let (results, counters, s) = trace_streams(&bvh, s, sixteen, batches);
+                (results, counters, s.tally, s.ray_lanes_width())
+            };
+            for sixteen in [true, false] {
+                let ((hits, blocked), counters, tally, width) = trace(true, sixteen);
+                if width == 0 || (!sixteen && width == 16) {
+                    continue;
+                }
+                let ((one_hits, one_blocked), one_counters, one_tally, _) = trace(false, sixteen);
+                assert_eq!(
+                    bits(&hits),
+                    bits(&one_hits),
+                    "{width} lanes, hand-off below {solo_below}"
+                );
+                assert_eq!(
+                    blocked, one_blocked,
+                    "{width} lanes, hand-off below {solo_below}"
+                );
+                assert_eq!(
+                    counters, one_counters,
+                    "{width} lanes, hand-off below {solo_below}"
+                );
+                assert_eq!(
+                    tally, one_tally,
+                    "{width} lanes, hand-off below {solo_below}"
+                );
+                if solo_below == 0 {
+                    assert_eq!(
+                        tally.leaf_tri_tests, counters.tri_tests,
+                        "every leaf by a list"
+                    );
+                }
+
+                assert!(tally.leaf_rays > 10 * tally.leaf_lists, "{tally:?}");
+                edges += hits
+                    .iter()
+                    .filter(|h| h.is_hit() && (h.u == 0.0 || h.v == 0.0 || h.u + h.v == 1.0))
+                    .count();
+                ties += hits.iter().filter(|h| twice.contains(&h.prim)).count();
+                assert!(blocked.iter().any(|&b| b) && !blocked.iter().all(|&b| b));
+            }
+        }
+        assert!(
+            edges > 5000 && ties > 1000,
+            "on an edge or vertex {edges}, ties {ties}"
+        );
+    }
 
     /// Rays that move along every axis walk the same stream with a ray per lane, sixteen
     /// lanes where the CPU has AVX-512 and eight where it has AVX2, as with a ray's four
@@ -501,26 +1010,14 @@ mod tests {
         let rays = hard_rays(&scene, 60_000, 9);
         let ids: Vec<u32> = (0..rays.len() as u32).collect();
         let trace = |ray_lanes: bool, sixteen: bool| {
-            let mut s = StreamScratch {
+            let s = StreamScratch {
                 ray_lanes,
                 ..StreamScratch::default()
             };
-            if !sixteen {
-                s.simd16 = None;
-            }
-            let width = s.ray_lanes_width();
-            let mut counters = TraceCounters::default();
-            let (mut hits, mut blocked) = (Vec::new(), Vec::new());
-            for chunk in ids.chunks(700) {
-                let mut h = vec![Hit::MISS; chunk.len()];
-                bvh.closest_stream(&rays, chunk, &mut h, &mut counters, &mut s);
-                hits.extend(h);
-                let mut b = vec![false; chunk.len()];
-                bvh.occluded_stream(&rays, chunk, &mut b, &mut counters, &mut s);
-                blocked.extend(b);
-            }
+            let batches = ids.chunks(700).map(|chunk| (&rays[..], chunk));
+            let (results, counters, s) = trace_streams(&bvh, s, sixteen, batches);
             let used = !s.columns.ray.is_empty();
-            ((hits, blocked), counters, s.tally, used, width)
+            (results, counters, s.tally, used, s.ray_lanes_width())
         };
         let (other, other_counters, other_tally, unused, _) = trace(false, true);
         assert!(!unused, "the other filter used no columns");
