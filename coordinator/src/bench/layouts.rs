@@ -313,6 +313,7 @@ fn bounds(
             scratch.ray_lanes,
             scratch.pair_filter,
             scratch.defer_to_descents,
+            scratch.leaf_lanes,
         );
         let mut variants = [0.0; 6];
         for k in 0..6 {
@@ -333,8 +334,8 @@ fn bounds(
                 scratch.ray_lanes,
                 scratch.pair_filter,
                 scratch.defer_to_descents,
+                scratch.leaf_lanes,
             ) = defaults;
-            scratch.leaf_lanes = true;
         }
         let [
             default_stream,
