@@ -168,9 +168,8 @@ pub struct BoundsRound {
     pub hot_stream: f64,
     /// The clustering's streams with the default filter, traced whole, in turn with
     /// `pair_stream`, `portable_stream`, `undeferred_stream`, `gathered_stream` and
-    /// `ray_leaf_stream` (each
-    /// round starting one later). Like every stream of this table but the last, their rays
-    /// are read in sequence, copied into cluster order first.
+    /// `ray_leaf_stream` (each round starting one later). Like every stream of this table
+    /// but the last, their rays are read in sequence, copied into cluster order first.
     pub default_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
     /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off).
@@ -305,10 +304,10 @@ fn bounds(
             })
         };
         // The three filters, the streams that defer nothing, those that gather their rays
-        // and those that test leaf lists a ray at a time in turn, each round starting one later, so that none is always the one
-        // traced right after the per-ray traces. All in the one scratch, switched: in a
-        // full run, traced with a scratch of its own, the Cornell box's streams, doing the
-        // same work, ran 4-5 % faster in every round.
+        // and those that test leaf lists a ray at a time in turn, each round starting one
+        // later, so that none is always the one traced right after the per-ray traces. All
+        // in the one scratch, switched: in a full run, traced with a scratch of its own, the
+        // Cornell box's streams, doing the same work, ran 4-5 % faster in every round.
         let defaults = (
             scratch.ray_lanes,
             scratch.pair_filter,
