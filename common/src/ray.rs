@@ -49,6 +49,13 @@ impl Hit {
     pub fn is_hit(&self) -> bool {
         self.prim != NO_HIT
     }
+
+    /// Whether a hit at `t` on triangle `prim` replaces this one: it is nearer, or as near
+    /// on a smaller primitive id (the tie rule every traversal shares). A NaN `t` never does.
+    #[inline(always)]
+    pub fn yields_to(&self, t: f32, prim: u32) -> bool {
+        t <= self.t && (t < self.t || prim < self.prim)
+    }
 }
 
 /// Offsets `p` along the geometric normal `n` so that a ray leaving on the side of `n` does

@@ -409,7 +409,7 @@ impl Slices<'_> {
                 let lane = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
                 let (t, prim) = (t[lane], block.prim[lane]);
-                if t <= best.t && (t < best.t || prim < best.prim) {
+                if best.yields_to(t, prim) {
                     *best = Hit {
                         t,
                         prim,

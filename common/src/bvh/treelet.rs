@@ -215,7 +215,7 @@ impl Bvh {
         };
         let merge = |best: &mut &mut [Hit], k: usize, found: &Hit| {
             let b = &mut best[entries[k].0 as usize];
-            if found.t < b.t || (found.t == b.t && found.prim < b.prim) {
+            if b.yields_to(found.t, found.prim) {
                 *b = *found;
             }
         };

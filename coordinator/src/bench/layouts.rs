@@ -169,7 +169,8 @@ pub struct BoundsRound {
     /// The clustering's streams with the default filter, traced whole, in turn with
     /// `pair_stream`, `portable_stream`, `undeferred_stream`, `gathered_stream` and
     /// `ray_leaf_stream` (each round starting one later). Like every stream of this table
-    /// but the last, their rays are read in sequence, copied into cluster order first.
+    /// but `gathered_stream`, their rays are read in sequence, copied into cluster order
+    /// first.
     pub default_stream: f64,
     /// The clustering's streams with the portable node filter (one ray per instruction, not
     /// two: [`StreamScratch::pair_filter`] and [`StreamScratch::ray_lanes`] off).

@@ -630,7 +630,7 @@ fn leaf_list<S: Lanes>(
                 let l = hits.trailing_zeros() as usize;
                 hits &= hits - 1;
                 let (t, best) = (ts[l], &mut best[ray(l)]);
-                if t <= best.t && (t < best.t || prim < best.prim) {
+                if best.yields_to(t, prim) {
                     *best = Hit {
                         t,
                         prim,
