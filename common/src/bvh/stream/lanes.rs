@@ -941,7 +941,7 @@ mod tests {
             clusters.push(rays);
         }
         assert!(mixed >= 20, "clusters of mixed shears: {mixed}");
-        let (mut edges, mut ties) = (0, 0);
+        let (mut edges, mut ties, mut compared) = (0, 0, 0);
         for solo_below in [0, SOLO_BELOW] {
             let ids: Vec<u32> = (0..400).collect();
             let trace = |leaf_lanes: bool, sixteen: bool| {
@@ -959,6 +959,7 @@ mod tests {
                 if width == 0 || (!sixteen && width == 16) {
                     continue;
                 }
+                compared += 1;
                 let ((one_hits, one_blocked), one_counters, one_tally, _) = trace(false, sixteen);
                 assert_eq!(
                     bits(&hits),
@@ -992,6 +993,10 @@ mod tests {
                 ties += hits.iter().filter(|h| twice.contains(&h.prim)).count();
                 assert!(blocked.iter().any(|&b| b) && !blocked.iter().all(|&b| b));
             }
+        }
+        if compared == 0 {
+            eprintln!("skipped: this CPU has neither AVX-512 nor AVX2, so no ray-per-lane stream");
+            return;
         }
         assert!(
             edges > 5000 && ties > 1000,
