@@ -8,7 +8,8 @@ its rate beside ours, on the same rays and triangles, one thread on each side.
 
 For each scene the dump holds `<scene>.tris.f32` (9 floats a triangle), `<scene>.rays.f32`
 (origin and direction, 6 floats a ray), `<scene>.t.f32` (our hit distance, inf on a miss)
-and `<scene>.json` (our single-thread Mrays/s). Prints a markdown table and writes
+and `<scene>.json` (our single-thread Mrays/s, per ray one at a time and, in dumps since
+2026-12-24, with that many rays descending at once). Prints a markdown table and writes
 `embree.json` beside the dump. Embree is given the rays in one call (`run(..., output=1)`,
 which loops over rtcIntersect1 in C), so Python overhead is outside the timed loop but the
 call's conversions are in it; its build is timed apart.
@@ -53,17 +54,27 @@ def main(directory):
                 "rays": int(len(rays)),
                 "triangles": int(meta["triangles"]),
                 "ours_mrays_per_s": meta["ours_mrays_per_s"],
+                "ours_interleaved_mrays_per_s": meta.get("ours_interleaved_mrays_per_s"),
+                "interleave": meta.get("interleave"),
                 "embree_mrays_per_s": len(rays) / trace_s / 1e6,
                 "embree_build_s": build_s,
                 "hit_miss_disagreements": hit_mismatch,
                 "t_rel_diff_above_1e-4": int(np.sum(rel > 1e-4)),
             }
         )
-    print("| scene | triangles | rays | ours BVH4 Mrays/s | Embree Mrays/s | Embree build s | hit/miss differ | t differs > 1e-4 |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    at_once = next((r["interleave"] for r in rows if r["interleave"]), None)
+    print(
+        "| scene | triangles | rays | ours BVH4 Mrays/s | "
+        + (f"ours BVH4, {at_once} at once, Mrays/s | " if at_once else "")
+        + "Embree Mrays/s | Embree build s | hit/miss differ | t differs > 1e-4 |"
+    )
+    print("|---|---:|---:|---:|" + ("---:|" if at_once else "") + "---:|---:|---:|---:|")
     for r in rows:
+        interleaved = r["ours_interleaved_mrays_per_s"]
         print(
-            f"| {r['scene']} | {r['triangles']} | {r['rays']} | {r['ours_mrays_per_s']:.2f} | {r['embree_mrays_per_s']:.2f} "
+            f"| {r['scene']} | {r['triangles']} | {r['rays']} | {r['ours_mrays_per_s']:.2f} | "
+            + ((f"{interleaved:.2f} | " if interleaved is not None else "n/a | ") if at_once else "")
+            + f"{r['embree_mrays_per_s']:.2f} "
             f"| {r['embree_build_s']:.2f} | {r['hit_miss_disagreements']} | {r['t_rel_diff_above_1e-4']} |"
         )
     json.dump(rows, open(os.path.join(directory, "embree.json"), "w"), indent=2)

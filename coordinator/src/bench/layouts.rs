@@ -820,7 +820,7 @@ pub fn compare(
             &prepared.scene.positions,
             &rays,
             &ours,
-            ours_wide,
+            (ours_wide, interleaved),
         )?;
     }
 
@@ -939,15 +939,15 @@ pub fn compare(
 }
 
 /// Writes the triangles (9 f32 each), the rays (origin and direction, 6 f32 each), our hit
-/// distances (f32, infinity for a miss) and our single-thread rate, little-endian, as
-/// `<prefix>.tris.f32`, `.rays.f32`, `.t.f32` and `.json`: the input of
-/// `coordinator/scripts/embree_compare.py`.
+/// distances (f32, infinity for a miss), little-endian, as `<prefix>.tris.f32`, `.rays.f32`
+/// and `.t.f32`, and as `.json` our single-thread rates, per ray one at a time and
+/// [`INTERLEAVE`] at once: the input of `coordinator/scripts/embree_compare.py`.
 fn dump_rays(
     prefix: &Path,
     tris: &[[glam::Vec3; 3]],
     rays: &[Ray],
     t: &[f32],
-    mrays_per_s: f64,
+    (one_at_a_time, interleaved): (f64, f64),
 ) -> Result<()> {
     let write = |ext: &str, floats: &mut dyn Iterator<Item = f32>| -> Result<()> {
         let path = prefix.with_extension(ext);
@@ -967,7 +967,13 @@ fn dump_rays(
             .flat_map(|r| r.origin.to_array().into_iter().chain(r.dir.to_array())),
     )?;
     write("t.f32", &mut t.iter().copied())?;
-    let json = serde_json::json!({"rays": rays.len(), "triangles": tris.len(), "ours_mrays_per_s": mrays_per_s});
+    let json = serde_json::json!({
+        "rays": rays.len(),
+        "triangles": tris.len(),
+        "ours_mrays_per_s": one_at_a_time,
+        "ours_interleaved_mrays_per_s": interleaved,
+        "interleave": INTERLEAVE,
+    });
     let path = prefix.with_extension("json");
     std::fs::write(&path, json.to_string())
         .with_context(|| format!("cannot write {}", path.display()))
