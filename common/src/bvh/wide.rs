@@ -163,14 +163,47 @@ pub(super) fn far_to_near4(mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
         let on = 0u64.wrapping_sub(u64::from(mask >> lane & 1));
         on & (1 << 34 | u64::from(k.to_bits()) << 2 | lane as u64)
     };
-    let mut k = [packed(0), packed(1), packed(2), packed(3)];
+    let k = largest_first([packed(0), packed(1), packed(2), packed(3)]);
+    (
+        k.map(|p| (p & 3) as usize),
+        (mask & 0xf).count_ones() as usize,
+    )
+}
+
+/// `k` sorted largest first by a sorting network of five compare-exchanges, without a branch.
+#[inline(always)]
+fn largest_first(mut k: [u64; 4]) -> [u64; 4] {
     for (a, b) in [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)] {
         let (x, y) = (k[a], k[b]);
         k[a] = x.max(y);
         k[b] = x.min(y);
     }
+    k
+}
+
+/// [`lanes_by`] for four lanes and keys of any sign (not NaN), by the sorting network of
+/// [`far_to_near4`] ([`largest_first`]), so that no branch depends on the keys. Each key is taken as an integer
+/// that orders as the key does (`-0` as `+0`, as the comparisons of `lanes_by` take it),
+/// and the lane is packed below it so that equal keys keep their lanes' order.
+#[inline(always)]
+pub(super) fn lanes_by4(mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
+    // Bit 34 marks a lane in `mask`, so every such lane sorts before every other; the
+    // network sorts the largest first, so the keys' order and the lanes' are inverted.
+    let packed = |lane: usize| {
+        let k = key[lane];
+        debug_assert!(mask >> lane & 1 == 0 || !k.is_nan(), "{k}");
+        let bits = (k + 0.0).to_bits();
+        let ordered = if bits >> 31 == 1 {
+            !bits
+        } else {
+            bits | 1 << 31
+        };
+        let on = 0u64.wrapping_sub(u64::from(mask >> lane & 1));
+        on & (1 << 34 | u64::from(!ordered) << 2 | (3 - lane as u64))
+    };
+    let k = largest_first([packed(0), packed(1), packed(2), packed(3)]);
     (
-        k.map(|p| (p & 3) as usize),
+        k.map(|p| 3 - (p & 3) as usize),
         (mask & 0xf).count_ones() as usize,
     )
 }
@@ -298,6 +331,35 @@ mod tests {
             assert_eq!(m, n, "mask {mask:04b}");
             let near_first: Vec<usize> = far[..m].iter().rev().copied().collect();
             assert_eq!(near_first, order[..n], "mask {mask:04b} keys {key:?}");
+        }
+    }
+
+    /// Every mask of four lanes, with keys of both signs drawn from few values (so that
+    /// ties, and zeros of either sign, are common), tiny ones, huge ones and infinities:
+    /// the network gives the insertion sort's order.
+    #[test]
+    fn lanes_by4_is_the_insertion_sorts_order() {
+        for i in 0..40_000u32 {
+            let k = PathKey::new(29, i, 0);
+            let key: [f32; 4] = std::array::from_fn(|lane| {
+                let u = k.uniform(0, lane as u32);
+                let sign = if k.uniform(1, lane as u32) < 0.5 {
+                    -1.0
+                } else {
+                    1.0
+                };
+                sign * match i % 4 {
+                    0 => (u * 3.0).floor(),
+                    1 => u * 1e-38,
+                    2 => (u * 40.0).exp2() - 1.0,
+                    _ => [0.0, 1.0, f32::INFINITY, f32::MIN_POSITIVE][(u * 4.0) as usize % 4],
+                }
+            });
+            let mask = i % 16;
+            let (order, n) = lanes_by(mask, key);
+            let (network, m) = lanes_by4(mask, key);
+            assert_eq!(m, n, "mask {mask:04b}");
+            assert_eq!(network[..m], order[..n], "mask {mask:04b} keys {key:?}");
         }
     }
 

@@ -363,6 +363,21 @@ pub(in crate::bvh) struct Columns {
 }
 
 impl Columns {
+    /// [`Columns::at_least`] with the check inlined and the growth out of line, for the
+    /// filter of every node.
+    #[inline(always)]
+    fn reserve(&mut self, n: usize) {
+        if self.ray.len() < n + MAX_LANES {
+            self.grow(n);
+        }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn grow(&mut self, n: usize) {
+        self.at_least(n);
+    }
+
     fn at_least(&mut self, n: usize) {
         let n = n + MAX_LANES;
         if self.ray.len() < n {
@@ -736,10 +751,13 @@ fn filter<S: Lanes>(
     counters: &mut TraceCounters,
 ) {
     let cols = &mut s.columns;
-    let (order, m) = wide::lanes_by(node.valid, Slices::centre_dot(node, mean).map(|c| -c));
+    // Without a branch on the keys: with the insertion sort of `wide::lanes_by`, and
+    // `Columns::at_least` called out of line, the streams took 1-2 % longer (BENCHMARKS.md,
+    // twenty-ninth session).
+    let (order, m) = wide::lanes_by4(node.valid, Slices::centre_dot(node, mean).map(|c| -c));
     // The region of the child of rank r: `len + MAX_LANES` entries from `end + r·stride`.
     let (end, stride) = (list.end, list.len() + MAX_LANES);
-    cols.at_least(end + m * stride);
+    cols.reserve(end + m * stride);
     let mut filled = [0usize; 4];
     let tests = u64::from(node.valid.count_ones());
     let widen = simd.splat(WIDEN);
