@@ -25,7 +25,7 @@ mod wide_avx;
 
 #[cfg(target_arch = "x86_64")]
 pub use eight::EightWide;
-pub use stream::{INTERLEAVE, SOLO_BELOW, StreamScratch, StreamTally};
+pub use stream::{INTERLEAVE, SOLO_BELOW, STREAM_INTERLEAVE, StreamScratch, StreamTally};
 pub use treelet::{DeferredTally, Treelets};
 
 use crate::ray::{Hit, Ray};

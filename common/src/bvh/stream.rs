@@ -229,27 +229,36 @@ pub struct StreamTally {
     pub deferred: u64,
 }
 
-/// The default [`StreamScratch::solo_below`]: on 1 M depth-1 rays of the 5 M-triangle
+/// The default [`StreamScratch::solo_below`]. On 1 M depth-1 rays of the 5 M-triangle
 /// benchmark scene a threshold of 8 traced 1.41 times as fast as unsorted per-ray traversal
-/// (median of three rounds), against 1.29 times for a stream that never hands over;
-/// thresholds up to 64 were within noise of 8, which keeps the most fetches shared
-/// (BENCHMARKS.md, `bench --solo-sweep`).
-pub const SOLO_BELOW: usize = 8;
+/// (median of three rounds), against 1.29 times for a stream that never hands over, and
+/// thresholds up to 64 were within the noise of whole sets traced in turn (`bench
+/// --solo-sweep`). Traced cluster by cluster in turn on a Zen 5 (`bench --rays-only`'s
+/// paired passes, six rounds), with [`STREAM_INTERLEAVE`] descents at once, 12 was 0.4 %
+/// faster than 8 and 0.8-0.9 % faster than 16 at depths 1 and 2 (BENCHMARKS.md, twenty-ninth
+/// session).
+pub const SOLO_BELOW: usize = 12;
 
-/// The default [`StreamScratch::interleave`], and the number of rays per-ray traversal
-/// advances at once (`trace.rs`). Descents advanced in turn overlap their cache misses, and
-/// since each descent prefetches its next node (`Slices::prefetch`) more of them pay: on 1 M
-/// depth-1 rays of the 5 M-triangle benchmark scene, one thread, per-ray traversal 8 at once
-/// traced 1.16-1.24 M rays/s in four runs where 4 at once traced 0.76-1.10, and streams
-/// 1.41-1.50 handing over 8 at once against 1.30-1.50 at 4 (`bench --rays-only`,
-/// `--interleave-sweep`; BENCHMARKS.md). On a Zen 5, alternated six times, 12 at once
-/// traced 1.89-2.19 M rays/s per ray against 1.48-1.90 at 8, and streams 2.73-3.08 against
-/// 2.55-2.89. Swept again there on 5 M depth-1 and depth-2 rays, three rounds each, per-ray
-/// traversal 24 at once traced 2.57-2.68 and 2.23-2.28 M rays/s against 2.39-2.45 and
-/// 1.99-2.00 at 12 (32 was within 2 % of 24), and the streams 3.66-3.71 and 3.11-3.15
-/// against 3.64-3.69 and 3.00-3.02; on the 10 k scene and the Cornell box neither moved.
-/// Before the prefetch, 4 was best: 1.16-1.27 times one by one.
+/// The number of rays per-ray traversal advances at once (`trace.rs`). Descents advanced in
+/// turn overlap their cache misses, and since each descent prefetches its next node
+/// (`Slices::prefetch`) more of them pay: on 1 M depth-1 rays of the 5 M-triangle benchmark
+/// scene, one thread, per-ray traversal 8 at once traced 1.16-1.24 M rays/s in four runs
+/// where 4 at once traced 0.76-1.10 (`bench --rays-only`, `--interleave-sweep`;
+/// BENCHMARKS.md). On a Zen 5, alternated six times, 12 at once traced 1.89-2.19 M rays/s per
+/// ray against 1.48-1.90 at 8. Swept again there on 5 M depth-1 and depth-2 rays, three
+/// rounds each, per-ray traversal 24 at once traced 2.57-2.68 and 2.23-2.28 M rays/s against
+/// 2.39-2.45 and 1.99-2.00 at 12 (32 was within 2 % of 24); on the 10 k scene and the Cornell
+/// box neither moved. Before the prefetch, 4 was best: 1.16-1.27 times one by one.
 pub const INTERLEAVE: usize = 24;
+
+/// The default [`StreamScratch::interleave`]: fewer than per-ray traversal's [`INTERLEAVE`].
+/// A stream's descents are short (about three node visits each) and start in subtrees its
+/// filter has prefetched. Traced cluster by cluster in turn on a Zen 5 (`bench --rays-only`'s
+/// paired passes, six rounds), with hand-off below [`SOLO_BELOW`], 16 was 0.7 % faster than
+/// 12 and than 24 at depths 1 and 2, and 8 was slower still; with 24 at once and hand-off
+/// below 8 together, the former defaults, the streams took 1.7-3.3 % longer at depth 1
+/// (BENCHMARKS.md, twenty-ninth session).
+pub const STREAM_INTERLEAVE: usize = 16;
 
 /// The descent slot of a ray that has none running.
 const NO_SLOT: u32 = u32::MAX;
@@ -392,7 +401,7 @@ impl Default for StreamScratch {
             free_slots: Vec::new(),
             ray_slots: Vec::new(),
             solo_below: SOLO_BELOW,
-            interleave: INTERLEAVE,
+            interleave: STREAM_INTERLEAVE,
             defer_to_descents: true,
             pair_filter: true,
             #[cfg(target_arch = "x86_64")]

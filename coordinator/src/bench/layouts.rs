@@ -19,7 +19,7 @@ use clustrace_common::ray::{Ray, spawn_ray};
 use clustrace_common::rng::PathKey;
 use clustrace_common::sampling::{Frame, cosine_hemisphere};
 
-use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, StreamScratch, Treelets};
+use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, STREAM_INTERLEAVE, StreamScratch, Treelets};
 use clustrace_common::ray::Hit;
 
 use crate::cluster::{self, ClusterParams};
@@ -194,6 +194,42 @@ pub struct BoundsRound {
     pub endpoint_stream: f64,
     /// Node fetches per ray of those streams.
     pub endpoint_stream_node_fetches_per_ray: f64,
+    /// For each of [`paired_settings`], the time the clusters' streams took with it over
+    /// the time they took with the default settings, cluster by cluster in turn.
+    pub paired: Vec<f64>,
+}
+
+/// A stream setting by name, and what it changes in a scratch of the default settings.
+pub type PairedSetting = (String, fn(&mut StreamScratch));
+
+/// The stream settings that [`BoundsRound::paired`] compares with the default ones, each
+/// with what it changes. They are traced in passes over the clusters, each cluster once by
+/// each setting, the settings taking turns from cluster to cluster: whole sets traced in
+/// turn, as the other streams of the bounds are, differed by up to 15 % from round to round
+/// on a noisy machine, while these ratios stayed within 1 % (BENCHMARKS.md, twenty-ninth
+/// session).
+pub fn paired_settings() -> Vec<PairedSetting> {
+    vec![
+        (format!("hand-off below {}", SOLO_BELOW - 4), |s| {
+            s.solo_below = SOLO_BELOW - 4
+        }),
+        (format!("hand-off below {}", SOLO_BELOW + 4), |s| {
+            s.solo_below = SOLO_BELOW + 4
+        }),
+        (format!("{} descents at once", STREAM_INTERLEAVE - 4), |s| {
+            s.interleave = STREAM_INTERLEAVE - 4
+        }),
+        (
+            format!("{INTERLEAVE} descents at once (per-ray traversal's)"),
+            |s| s.interleave = INTERLEAVE,
+        ),
+        ("leaf lists a ray at a time".into(), |s| {
+            s.leaf_lanes = false
+        }),
+        ("every hand-off its own descent".into(), |s| {
+            s.defer_to_descents = false
+        }),
+    ]
 }
 
 /// The rays per group of [`BoundsRound::pixel_grouped_again`]: four descents for each of the
@@ -352,6 +388,37 @@ fn bounds(
             hot_stream +=
                 time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
         });
+        // Each variant against the default in passes over the clusters: cluster i of pass p
+        // traced with setting (i + p) % k, so that every cluster is traced once by each,
+        // from cold caches, and each pass interleaves them all ([`paired_settings`]).
+        let settings = paired_settings();
+        let k = settings.len() + 1;
+        let mut sums = vec![0.0; k];
+        let defaults = (
+            scratch.solo_below,
+            scratch.interleave,
+            scratch.leaf_lanes,
+            scratch.defer_to_descents,
+        );
+        for pass in 0..k {
+            let mut i = 0;
+            each_cluster(clustering, &seq, &mut out, |ids, out| {
+                let v = (i + pass) % k;
+                i += 1;
+                if v > 0 {
+                    (settings[v - 1].1)(&mut scratch);
+                }
+                sums[v] +=
+                    time(&mut || bvh.closest_stream(&by_cluster, ids, out, &mut c, &mut scratch));
+                (
+                    scratch.solo_below,
+                    scratch.interleave,
+                    scratch.leaf_lanes,
+                    scratch.defer_to_descents,
+                ) = defaults;
+            });
+        }
+        let paired = sums[1..].iter().map(|t| t / sums[0]).collect();
         BoundsRound {
             cold_per_ray: rate(cold),
             hot_per_ray: rate(hot),
@@ -372,6 +439,7 @@ fn bounds(
             ray_lanes: scratch.ray_lanes_width(),
             endpoint_stream: rate(endpoint_stream),
             endpoint_stream_node_fetches_per_ray: fetches.node_fetches as f64 / n.max(1) as f64,
+            paired,
         }
     });
     Bounds {
@@ -623,7 +691,7 @@ fn sweep_solo(
     let settings: Vec<(usize, usize)> = or_default(solos, SOLO_BELOW)
         .into_iter()
         .flat_map(|solo| {
-            or_default(interleaves, INTERLEAVE)
+            or_default(interleaves, STREAM_INTERLEAVE)
                 .into_iter()
                 .map(move |k| (solo, k))
         })

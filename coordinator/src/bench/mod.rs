@@ -32,7 +32,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use clustrace_common::bvh::INTERLEAVE;
+use clustrace_common::bvh::{INTERLEAVE, SOLO_BELOW, STREAM_INTERLEAVE};
 use clustrace_common::procedural;
 use clustrace_common::scene::Scene;
 
@@ -256,6 +256,21 @@ fn wins_cell(v: &[f64]) -> String {
     }
     let wins = v.iter().filter(|&&r| r > 1.0).count();
     format!("{}, above 1 in {wins} of {}", ratio_cell(v), v.len())
+}
+
+/// [`wins_cell`] to three decimals, for ratios that differ from 1 by a per cent or two.
+fn fine_wins_cell(v: &[f64]) -> String {
+    if v.is_empty() {
+        return "n/a".into();
+    }
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let wins = v.iter().filter(|&&r| r > 1.0).count();
+    format!(
+        "{:.3}x [{lo:.3}, {hi:.3}], above 1 in {wins} of {}",
+        median(v),
+        v.len()
+    )
 }
 
 /// Median of `v` (NaN if empty).
@@ -662,6 +677,37 @@ fn markdown(report: &BenchReport) -> String {
             ratio(&|b| b.pixel_grouped_again / b.pixel_grouped_first),
             ratio(&|b| b.pixel_grouped_reversed / b.pixel_grouped_first),
         ));
+    }
+    let settings = layouts::paired_settings();
+    md.push_str(&format!(
+        "\nThe clusters' streams with the default settings (hand-off below {SOLO_BELOW}, \
+         {STREAM_INTERLEAVE} descents at once) against each of these, the same rays, one \
+         thread, traced in passes over the clusters so that each cluster is traced once with \
+         each setting from cold caches, the settings taking turns from cluster to cluster; \
+         per round the time with the setting over the time with the default (above 1: the \
+         default is the faster), median of {bounds_rounds} rounds [lowest, highest]:\n\n\
+         | scene | {} |\n|---|{}\n",
+        settings
+            .iter()
+            .map(|(name, _)| name.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(settings.len()),
+    ));
+    for s in &report.scenes {
+        let cells: Vec<String> = (0..settings.len())
+            .map(|j| {
+                let v: Vec<f64> = s
+                    .layouts
+                    .bounds
+                    .rounds
+                    .iter()
+                    .filter_map(|b| b.paired.get(j).copied())
+                    .collect();
+                fine_wins_cell(&v)
+            })
+            .collect();
+        md.push_str(&format!("| {} | {} |\n", s.scene, cells.join(" | ")));
     }
     if report
         .scenes
