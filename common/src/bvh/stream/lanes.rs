@@ -9,8 +9,9 @@
 //! The other filters load each ray's record by its index (the 160 bytes of a
 //! [`PreparedRay`]), test it against the node's four boxes in the lanes of one vector, and
 //! write its mask and entry distances; the children's lists are then written in a second
-//! pass. Here each lane makes the one-ray test's operations in its order, so the masks and
-//! entry distances are the same bits, and the traversal (lists, order of children, hand-off
+//! pass. Here each lane makes the one-ray test's operations in its order (but for one
+//! reordering that gives the same, at the far distances: `filter`), so the masks and entry
+//! distances are the same bits, and the traversal (lists, order of children, hand-off
 //! to per-ray descents, leaves, counters) is the same as the stream's.
 //!
 //! A list that reaches a leaf is tested a ray per lane too, against one of the leaf's
@@ -785,7 +786,7 @@ fn filter<S: Lanes>(
         let ray = simd.load_rays(&cols.ray, k);
         for (rank, &lane) in order[..m].iter().enumerate() {
             let mut t0 = simd.splat(0.0);
-            let mut t1 = t_max;
+            let mut far = simd.splat(f32::INFINITY);
             for axis in 0..3 {
                 // Through the arrays: glam indexes a `Vec4` through a jump table on the lane.
                 let lo = simd.splat(node.min[axis].as_ref()[lane]);
@@ -793,10 +794,15 @@ fn filter<S: Lanes>(
                 let a = simd.mul(simd.sub(lo, o[axis]), inv[axis]);
                 let b = simd.mul(simd.sub(hi, o[axis]), inv[axis]);
                 let near = simd.min(b, a);
-                let far = simd.mul(simd.max(a, b), widen);
                 t0 = simd.max(near, t0);
-                t1 = simd.min(far, t1);
+                far = simd.min(simd.max(a, b), far);
             }
+            // The one-ray test widens each axis's far distance before taking the least;
+            // widening the least gives the same (rounding is monotone, and either form's
+            // `minps` drops a NaN distance alike), with one product instead of three: 0-1 %
+            // faster (BENCHMARKS.md, twenty-ninth session). Only a zero's sign may differ,
+            // which no comparison sees, and `t1` is not kept.
+            let t1 = simd.min(simd.mul(far, widen), t_max);
             let entered = live & simd.le(t0, simd.mul(t1, widen));
             if entered == 0 {
                 continue;
