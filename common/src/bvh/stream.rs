@@ -233,11 +233,11 @@ pub struct StreamTally {
 /// benchmark scene a threshold of 8 traced 1.41 times as fast as unsorted per-ray traversal
 /// (median of three rounds), against 1.29 times for a stream that never hands over, and
 /// thresholds up to 64 were within the noise of whole sets traced in turn (`bench
-/// --solo-sweep`). Traced cluster by cluster in turn on a Zen 5 (`bench --rays-only`'s
-/// paired passes, six rounds), with [`STREAM_INTERLEAVE`] descents at once, 12 was 0.4 %
-/// faster than 8 and 0.8-0.9 % faster than 16 at depths 1 and 2 (BENCHMARKS.md, twenty-ninth
-/// session).
-pub const SOLO_BELOW: usize = 12;
+/// --solo-sweep`). Traced cluster by cluster in turn on a Zen 5 (`bench`'s paired passes),
+/// with [`STREAM_INTERLEAVE`] descents at once, 12 was within 0.4 % of 8 on 5 M triangles at
+/// depths 1 and 2, but 8 was 4 % faster on 10 k triangles and 1 % on 1 M and on the real
+/// model, so 8 stays (BENCHMARKS.md, twenty-ninth session).
+pub const SOLO_BELOW: usize = 8;
 
 /// The number of rays per-ray traversal advances at once (`trace.rs`). Descents advanced in
 /// turn overlap their cache misses, and since each descent prefetches its next node
@@ -253,11 +253,12 @@ pub const INTERLEAVE: usize = 24;
 
 /// The default [`StreamScratch::interleave`]: fewer than per-ray traversal's [`INTERLEAVE`].
 /// A stream's descents are short (about three node visits each) and start in subtrees its
-/// filter has prefetched. Traced cluster by cluster in turn on a Zen 5 (`bench --rays-only`'s
-/// paired passes, six rounds), with hand-off below [`SOLO_BELOW`], 16 was 0.7 % faster than
-/// 12 and than 24 at depths 1 and 2, and 8 was slower still; with 24 at once and hand-off
-/// below 8 together, the former defaults, the streams took 1.7-3.3 % longer at depth 1
-/// (BENCHMARKS.md, twenty-ninth session).
+/// filter has prefetched. Traced cluster by cluster in turn on a Zen 5 (`bench`'s paired
+/// passes, hand-off below 12), 16 was 0.7 % faster than 12 and than 24 on 5 M depth-1 and
+/// depth-2 rays, and 8 slower still; 24 was 0.6-1.2 % slower on the Cornell box, 1 M
+/// triangles and the real model, as fast on 10 k. With 24 at once and hand-off below 8, the
+/// former defaults, the 5 M streams took 1.7-3.3 % longer at depth 1 (BENCHMARKS.md,
+/// twenty-ninth session).
 pub const STREAM_INTERLEAVE: usize = 16;
 
 /// The descent slot of a ray that has none running.
