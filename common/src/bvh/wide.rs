@@ -182,9 +182,10 @@ fn largest_first(mut k: [u64; 4]) -> [u64; 4] {
 }
 
 /// [`lanes_by`] for four lanes and keys of any sign (not NaN), by the sorting network of
-/// [`far_to_near4`] ([`largest_first`]), so that no branch depends on the keys. Each key is taken as an integer
-/// that orders as the key does (`-0` as `+0`, as the comparisons of `lanes_by` take it),
-/// and the lane is packed below it so that equal keys keep their lanes' order.
+/// [`far_to_near4`] ([`largest_first`]), so that no branch depends on the keys. Each key is
+/// taken as an integer that orders as the key does (`-0` as `+0`, as the comparisons of
+/// `lanes_by` take it), and the lane is packed below it so that equal keys keep their
+/// lanes' order.
 #[inline(always)]
 pub(super) fn lanes_by4(mask: u32, key: [f32; 4]) -> ([usize; 4], usize) {
     // Bit 34 marks a lane in `mask`, so every such lane sorts before every other; the

@@ -207,7 +207,8 @@ pub type PairedSetting = (String, fn(&mut StreamScratch));
 /// each setting, the settings taking turns from cluster to cluster: whole sets traced in
 /// turn, as the other streams of the bounds are, differed by up to 15 % from round to round
 /// on a noisy machine, while these ratios stayed within 1 % (BENCHMARKS.md, twenty-ninth
-/// session).
+/// session). A setting may change only `solo_below`, `interleave`, `leaf_lanes` and
+/// `defer_to_descents`: the passes put back those four after each cluster.
 pub fn paired_settings() -> Vec<PairedSetting> {
     vec![
         (format!("hand-off below {}", SOLO_BELOW - 4), |s| {

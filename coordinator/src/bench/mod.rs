@@ -240,35 +240,38 @@ fn paired_table(
 
 /// `median [lowest, highest]` of ratios, or "n/a" for none.
 fn ratio_cell(v: &[f64]) -> String {
+    ratio_cell_to(v, 2)
+}
+
+/// [`ratio_cell`] to `decimals` decimals.
+fn ratio_cell_to(v: &[f64], decimals: usize) -> String {
     if v.is_empty() {
         return "n/a".into();
     }
     let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    format!("{:.2}x [{lo:.2}, {hi:.2}]", median(v))
+    format!(
+        "{:.decimals$}x [{lo:.decimals$}, {hi:.decimals$}]",
+        median(v)
+    )
 }
 
 /// [`ratio_cell`] and how many of the ratios exceed 1: for two configurations traced in turn
 /// in each round, how often the first was the faster.
 fn wins_cell(v: &[f64]) -> String {
-    if v.is_empty() {
-        return "n/a".into();
-    }
-    let wins = v.iter().filter(|&&r| r > 1.0).count();
-    format!("{}, above 1 in {wins} of {}", ratio_cell(v), v.len())
+    wins_cell_to(v, 2)
 }
 
-/// [`wins_cell`] to three decimals, for ratios that differ from 1 by a per cent or two.
-fn fine_wins_cell(v: &[f64]) -> String {
+/// [`wins_cell`] to `decimals` decimals (three for ratios that differ from 1 by a per cent
+/// or two).
+fn wins_cell_to(v: &[f64], decimals: usize) -> String {
     if v.is_empty() {
         return "n/a".into();
     }
-    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let wins = v.iter().filter(|&&r| r > 1.0).count();
     format!(
-        "{:.3}x [{lo:.3}, {hi:.3}], above 1 in {wins} of {}",
-        median(v),
+        "{}, above 1 in {wins} of {}",
+        ratio_cell_to(v, decimals),
         v.len()
     )
 }
@@ -704,7 +707,7 @@ fn markdown(report: &BenchReport) -> String {
                     .iter()
                     .filter_map(|b| b.paired.get(j).copied())
                     .collect();
-                fine_wins_cell(&v)
+                wins_cell_to(&v, 3)
             })
             .collect();
         md.push_str(&format!("| {} | {} |\n", s.scene, cells.join(" | ")));
